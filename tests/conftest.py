@@ -4,3 +4,10 @@ import os
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+try:  # the PyTorch references run far faster single-threaded on this 2-core machine
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:
+    pass

@@ -1,0 +1,870 @@
+"""The Stable Video Diffusion denoiser: a spatio-temporal UNet in flax.linen.
+
+Mirrors diffusers' ``UNetSpatioTemporalConditionModel`` (= sgm's ``VideoUNet``): every
+spatial ResBlock is followed by a temporal (3x1x1) ResBlock and the two are mixed by a
+learned alpha; every spatial transformer block is followed by a temporal transformer block
+(self-attention over frames, with a sinusoidal frame-index position embedding) mixed by a
+learned alpha; the timestep embedding gets the micro-conditioning (fps_id, motion_bucket_id,
+cond_aug; each a sinusoidal embedding) added to it.
+
+Parameter names follow the diffusers module names so that a checkpoint converts by rename +
+transpose (see ``dreamitate_jax.video.weights``): a diffusers key
+``down_blocks.0.attentions.1.transformer_blocks.0.attn1.to_q.weight`` is the flax param
+``down_blocks_0/attentions_1/transformer_blocks_0/attn1/to_q/kernel`` (list indices are
+glued to the list name with ``_``; ``weight`` becomes ``kernel`` for Dense/Conv and
+``scale`` for GroupNorm/LayerNorm; kernels are transposed to flax layout).
+
+Layout: activations are ``(B, T, H, W, C)`` (NHWC frames) throughout; spatial layers fold
+``B*T`` into their batch, temporal layers act along ``T``.
+
+Cross-attention context
+-----------------------
+``context`` is either shared, ``(B, L, D)`` (diffusers' case: one image embedding for the
+whole clip, broadcast to every frame), or per frame, ``(B, T, L, D)`` (Dreamitate's stereo
+packing: each output frame attends to the embedding of its own camera view).
+
+* Spatial transformer blocks: frame ``t`` cross-attends to ``context[:, t]``.
+* Temporal transformer blocks (``UNetConfig.temporal_context``):
+
+  - ``"first_frame"`` (default): every token cross-attends to the *first frame's* context
+    ``context[:, 0]``. This is exactly what diffusers / sgm compute when given per-frame
+    context (``TransformerSpatioTemporalModel`` takes ``time_context[::num_frames]``), i.e.
+    what the released Dreamitate model was trained with.
+  - ``"per_frame"``: the token of frame ``t`` cross-attends to ``context[:, t]``.
+
+  With a shared context both modes equal diffusers exactly.
+
+Speed: ``UNetConfig.dtype`` is the compute dtype (bf16 on GPU), params stay in
+``param_dtype`` (fp32); GroupNorm / LayerNorm statistics and the small embedding MLPs run in
+fp32; attention goes through ``jax.nn.dot_product_attention`` (cuDNN flash attention on GPU
+with bf16/fp16, see ``attention_impl``); ``remat=True`` wraps every ResBlock and transformer
+in ``nn.remat`` (gradient checkpointing) for training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import flax.linen as nn
+
+__all__ = [
+    "UNetConfig",
+    "SpatioTemporalUNet",
+    "timestep_embedding",
+    "init_params",
+    "param_shapes",
+    "count_params",
+]
+
+DOWN_CROSS = "CrossAttnDownBlockSpatioTemporal"
+DOWN_PLAIN = "DownBlockSpatioTemporal"
+UP_CROSS = "CrossAttnUpBlockSpatioTemporal"
+UP_PLAIN = "UpBlockSpatioTemporal"
+_DOWN_TYPES = (DOWN_CROSS, DOWN_PLAIN)
+_UP_TYPES = (UP_CROSS, UP_PLAIN)
+_TEMPORAL_CONTEXT_MODES = ("first_frame", "per_frame")
+_ATTENTION_IMPLS = (None, "auto", "xla", "cudnn")
+
+
+# ---------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------
+
+
+def _per_block(value, n: int, field: str) -> tuple:
+    if isinstance(value, (int, np.integer)):
+        return (int(value),) * n
+    value = tuple(int(v) for v in value)
+    if len(value) != n:
+        raise ValueError(f"UNetConfig.{field}: expected {n} entries (one per block), got {len(value)}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class UNetConfig:
+    """Architecture + numerics of the spatio-temporal UNet.
+
+    Architecture fields have diffusers' names and meaning; per-block fields are tuples with
+    one entry per down block (up blocks use them reversed, the mid block the last entry).
+    ``num_frames`` / ``sample_size`` are informational (the network runs at any T, H, W).
+
+    Execution fields:
+      temporal_context: "first_frame" | "per_frame" -- what the temporal transformer's
+        cross-attention sees with a per-frame context (module docstring).
+      dtype: compute dtype ("float32"; "bfloat16" on GPU). Norm statistics, embedding MLPs
+        and the output stay fp32.
+      param_dtype: dtype params are created in (fp32).
+      remat: wrap every SpatioTemporalResBlock / TransformerSpatioTemporalModel in
+        ``nn.remat`` (recompute activations in the backward pass; for training).
+      attention_impl: passed to ``jax.nn.dot_product_attention``; None / "auto" picks
+        "cudnn" on GPU for bf16/fp16 with a supported head dim (falling back to "xla" if
+        cuDNN refuses the shape) and "xla" elsewhere (jax's own None means XLA).
+    """
+
+    in_channels: int = 8
+    out_channels: int = 4
+    down_block_types: tuple[str, ...] = (DOWN_CROSS, DOWN_CROSS, DOWN_CROSS, DOWN_PLAIN)
+    up_block_types: tuple[str, ...] = (UP_PLAIN, UP_CROSS, UP_CROSS, UP_CROSS)
+    block_out_channels: tuple[int, ...] = (320, 640, 1280, 1280)
+    layers_per_block: tuple[int, ...] = (2, 2, 2, 2)
+    transformer_layers_per_block: tuple[int, ...] = (1, 1, 1, 1)
+    num_attention_heads: tuple[int, ...] = (5, 10, 20, 20)
+    cross_attention_dim: int = 1024
+    addition_time_embed_dim: int = 256
+    projection_class_embeddings_input_dim: int = 768
+    norm_num_groups: int = 32
+    num_frames: int = 25
+    sample_size: int | None = 96
+    # numerics / execution
+    temporal_context: str = "first_frame"
+    dtype: Any = "float32"
+    param_dtype: Any = "float32"
+    remat: bool = False
+    attention_impl: str | None = "auto"
+
+    def __post_init__(self):
+        n = len(self.block_out_channels)
+        if n < 1:
+            raise ValueError("UNetConfig.block_out_channels: need at least one block")
+        for name in ("down_block_types", "up_block_types"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(
+                    f"UNetConfig.{name}: expected {n} entries (len(block_out_channels)), "
+                    f"got {len(getattr(self, name))}"
+                )
+        for t in self.down_block_types:
+            if t not in _DOWN_TYPES:
+                raise ValueError(f"UNetConfig.down_block_types: unsupported block {t!r}; expected one of {_DOWN_TYPES}")
+        for t in self.up_block_types:
+            if t not in _UP_TYPES:
+                raise ValueError(f"UNetConfig.up_block_types: unsupported block {t!r}; expected one of {_UP_TYPES}")
+        for name in ("block_out_channels", "layers_per_block", "transformer_layers_per_block", "num_attention_heads"):
+            object.__setattr__(self, name, _per_block(getattr(self, name), n, name))
+        for c, h in zip(self.block_out_channels, self.num_attention_heads):
+            if c % h:
+                raise ValueError(f"UNetConfig.num_attention_heads: {h} heads do not divide {c} channels")
+            if c % self.norm_num_groups:
+                raise ValueError(
+                    f"UNetConfig.block_out_channels: {c} channels not divisible by norm_num_groups={self.norm_num_groups}"
+                )
+        if self.projection_class_embeddings_input_dim % self.addition_time_embed_dim:
+            raise ValueError(
+                "UNetConfig.projection_class_embeddings_input_dim must be a multiple of addition_time_embed_dim "
+                f"({self.projection_class_embeddings_input_dim} vs {self.addition_time_embed_dim})"
+            )
+        if self.temporal_context not in _TEMPORAL_CONTEXT_MODES:
+            raise ValueError(
+                f"UNetConfig.temporal_context: {self.temporal_context!r}, expected one of {_TEMPORAL_CONTEXT_MODES}"
+            )
+        if self.attention_impl not in _ATTENTION_IMPLS:
+            raise ValueError(f"UNetConfig.attention_impl: {self.attention_impl!r}, expected one of {_ATTENTION_IMPLS}")
+        for name in ("dtype", "param_dtype"):
+            try:
+                jnp.dtype(getattr(self, name))
+            except TypeError as e:
+                raise ValueError(f"UNetConfig.{name}: not a dtype: {getattr(self, name)!r}") from e
+
+    # -- derived -----------------------------------------------------------------------
+    @property
+    def num_added_time_ids(self) -> int:
+        return self.projection_class_embeddings_input_dim // self.addition_time_embed_dim
+
+    @property
+    def time_embed_dim(self) -> int:
+        return 4 * self.block_out_channels[0]
+
+    # -- presets -----------------------------------------------------------------------
+    @classmethod
+    def svd(cls, **overrides) -> "UNetConfig":
+        """stabilityai/stable-video-diffusion-img2vid (14 frames): 1,524,623,082 params."""
+        return cls(num_frames=14, **overrides)
+
+    @classmethod
+    def svd_xt(cls, **overrides) -> "UNetConfig":
+        """stabilityai/stable-video-diffusion-img2vid-xt (25 frames): same architecture."""
+        return cls(num_frames=25, **overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "UNetConfig":
+        """Two-level toy config for CPU tests (a few hundred thousand params)."""
+        kw = dict(
+            in_channels=8,
+            out_channels=4,
+            down_block_types=(DOWN_CROSS, DOWN_PLAIN),
+            up_block_types=(UP_PLAIN, UP_CROSS),
+            block_out_channels=(32, 64),
+            layers_per_block=(1, 1),
+            transformer_layers_per_block=(1, 1),
+            num_attention_heads=(2, 4),
+            cross_attention_dim=32,
+            addition_time_embed_dim=8,
+            projection_class_embeddings_input_dim=24,
+            num_frames=4,
+            sample_size=8,
+        )
+        kw.update(overrides)
+        return cls(**kw)
+
+    @classmethod
+    def small(cls, **overrides) -> "UNetConfig":
+        """A trainable-on-one-GPU config with SVD's structure (4 levels, narrower)."""
+        kw = dict(
+            block_out_channels=(64, 128, 256, 256),
+            layers_per_block=(1, 1, 1, 1),
+            num_attention_heads=(2, 4, 8, 8),
+            cross_attention_dim=256,
+            addition_time_embed_dim=64,
+            projection_class_embeddings_input_dim=192,
+            sample_size=32,
+        )
+        kw.update(overrides)
+        return cls(**kw)
+
+    # -- diffusers interop -------------------------------------------------------------
+    @classmethod
+    def from_diffusers_config(cls, config: Mapping[str, Any], **overrides) -> "UNetConfig":
+        """Build from a diffusers ``UNetSpatioTemporalConditionModel`` ``config.json`` dict."""
+        if not isinstance(config, Mapping):
+            raise ValueError(f"UNet config: expected a dict, got {type(config).__name__}")
+        cname = config.get("_class_name", "UNetSpatioTemporalConditionModel")
+        if cname != "UNetSpatioTemporalConditionModel":
+            raise ValueError(f"UNet config field '_class_name': {cname!r} is not UNetSpatioTemporalConditionModel")
+        defaults = cls.svd_xt()
+        down = tuple(config.get("down_block_types", defaults.down_block_types))
+        n = len(down)
+
+        def get(key, default):
+            return config[key] if config.get(key) is not None else default
+
+        cad = get("cross_attention_dim", defaults.cross_attention_dim)
+        if not isinstance(cad, (int, np.integer)):
+            cad = tuple(cad)
+            if len(set(cad)) != 1:
+                raise ValueError(
+                    f"UNet config field 'cross_attention_dim': per-block dims {cad} are not supported "
+                    "(one context tensor feeds every block)"
+                )
+            cad = cad[0]
+        tl = get("transformer_layers_per_block", 1)
+        if not isinstance(tl, (int, np.integer)) and any(not isinstance(v, (int, np.integer)) for v in tl):
+            raise ValueError("UNet config field 'transformer_layers_per_block': nested tuples are not supported")
+        sample_size = config.get("sample_size")
+        if isinstance(sample_size, (list, tuple)):
+            sample_size = int(sample_size[0])
+        kw = dict(
+            in_channels=int(get("in_channels", 8)),
+            out_channels=int(get("out_channels", 4)),
+            down_block_types=down,
+            up_block_types=tuple(get("up_block_types", defaults.up_block_types)),
+            block_out_channels=tuple(get("block_out_channels", defaults.block_out_channels)),
+            layers_per_block=_per_block(get("layers_per_block", 2), n, "layers_per_block"),
+            transformer_layers_per_block=_per_block(tl, n, "transformer_layers_per_block"),
+            num_attention_heads=_per_block(get("num_attention_heads", defaults.num_attention_heads), n,
+                                           "num_attention_heads"),
+            cross_attention_dim=int(cad),
+            addition_time_embed_dim=int(get("addition_time_embed_dim", 256)),
+            projection_class_embeddings_input_dim=int(get("projection_class_embeddings_input_dim", 768)),
+            num_frames=int(get("num_frames", 25)),
+            sample_size=sample_size,
+        )
+        kw.update(overrides)
+        try:
+            return cls(**kw)
+        except TypeError as e:  # unknown override
+            raise ValueError(f"UNet config: {e}") from e
+
+    def to_diffusers_config(self) -> dict:
+        """The kwargs of the equivalent diffusers ``UNetSpatioTemporalConditionModel``."""
+        return dict(
+            sample_size=self.sample_size,
+            in_channels=self.in_channels,
+            out_channels=self.out_channels,
+            down_block_types=tuple(self.down_block_types),
+            up_block_types=tuple(self.up_block_types),
+            block_out_channels=tuple(self.block_out_channels),
+            addition_time_embed_dim=self.addition_time_embed_dim,
+            projection_class_embeddings_input_dim=self.projection_class_embeddings_input_dim,
+            layers_per_block=tuple(self.layers_per_block),
+            cross_attention_dim=self.cross_attention_dim,
+            transformer_layers_per_block=tuple(self.transformer_layers_per_block),
+            num_attention_heads=tuple(self.num_attention_heads),
+            num_frames=self.num_frames,
+        )
+
+
+# ---------------------------------------------------------------------------------------
+# Small functional pieces
+# ---------------------------------------------------------------------------------------
+
+
+def timestep_embedding(t, dim: int, max_period: float = 10000.0):
+    """Sinusoidal embedding, diffusers ``Timesteps(dim, flip_sin_to_cos=True, shift=0)``.
+
+    t: (N,) -> (N, dim) float32, ``[cos(t f_k), sin(t f_k)]`` with
+    ``f_k = exp(-ln(max_period) k / (dim/2))``, k < dim/2 (zero-padded if dim is odd).
+    """
+    t = jnp.asarray(t, jnp.float32)
+    half = dim // 2
+    freqs = jnp.exp(-np.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = t[:, None] * freqs[None, :]
+    emb = jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+    if dim % 2:
+        emb = jnp.pad(emb, ((0, 0), (0, 1)))
+    return emb
+
+
+def _group_norm(x, name: str, groups: int, eps: float, param_dtype, out_dtype):
+    """GroupNorm with fp32 statistics. x (N, ..., C): stats over all axes but N, per group."""
+    y = nn.GroupNorm(
+        num_groups=groups, epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype,
+        use_fast_variance=False, name=name,
+    )(x.astype(jnp.float32))
+    return y.astype(out_dtype)
+
+
+def _layer_norm(x, name: str, param_dtype, out_dtype, eps: float = 1e-5):
+    y = nn.LayerNorm(epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype, use_fast_variance=False,
+                     name=name)(x.astype(jnp.float32))
+    return y.astype(out_dtype)
+
+
+def _upsample_nearest(x, size: tuple[int, int]):
+    """Nearest-neighbour resize of (B, T, H, W, C) to (B, T, *size, C), torch's index rule."""
+    B, T, H, W, C = x.shape
+    Ho, Wo = size
+    if (Ho, Wo) == (2 * H, 2 * W):
+        x = jnp.broadcast_to(x[:, :, :, None, :, None, :], (B, T, H, 2, W, 2, C))
+        return x.reshape(B, T, Ho, Wo, C)
+    # torch: src = min(floor(dst * (in / out)), in - 1), computed in float32
+    ih = np.minimum(np.floor(np.arange(Ho, dtype=np.float32) * np.float32(H / Ho)), H - 1).astype(np.int32)
+    iw = np.minimum(np.floor(np.arange(Wo, dtype=np.float32) * np.float32(W / Wo)), W - 1).astype(np.int32)
+    return jnp.take(jnp.take(x, ih, axis=2), iw, axis=3)
+
+
+def _resolve_attention_impl(impl: str | None, dtype, head_dim: int) -> str:
+    if impl in ("xla", "cudnn"):
+        return impl
+    # None / "auto": cuDNN flash attention where it applies, else XLA. (jax's own
+    # implementation=None currently always means XLA.)
+    if (
+        jax.default_backend() == "gpu"
+        and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+        and head_dim % 8 == 0
+        and head_dim <= 128
+    ):
+        return "cudnn"
+    return "xla"
+
+
+# ---------------------------------------------------------------------------------------
+# Modules
+# ---------------------------------------------------------------------------------------
+
+
+class TimestepEmbedding(nn.Module):
+    """diffusers ``TimestepEmbedding``: linear_1 -> SiLU -> linear_2 (run in fp32)."""
+
+    features: int
+    out_features: int | None = None
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.Dense(self.features, dtype=jnp.float32, param_dtype=self.param_dtype, name="linear_1")(x)
+        x = nn.silu(x)
+        return nn.Dense(self.out_features or self.features, dtype=jnp.float32, param_dtype=self.param_dtype,
+                        name="linear_2")(x)
+
+
+class AlphaBlender(nn.Module):
+    """Learned mix ``a * x_spatial + (1 - a) * x_temporal`` with ``a = sigmoid(mix_factor)``.
+
+    (diffusers' ``learned_with_images`` strategy; the UNet's image_only_indicator is all
+    zeros, so the sigmoid branch is the only one taken.)
+    """
+
+    init_value: float = 0.5
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x_spatial, x_temporal):
+        mix = self.param("mix_factor", nn.initializers.constant(self.init_value), (1,), self.param_dtype)
+        a = jax.nn.sigmoid(mix.astype(jnp.float32)).astype(x_spatial.dtype)
+        return a * x_spatial + (1 - a) * x_temporal
+
+
+class ResnetBlock2D(nn.Module):
+    """Spatial ResBlock (diffusers ``ResnetBlock2D``), per frame. (B,T,H,W,Cin) -> (B,T,H,W,Cout)."""
+
+    out_channels: int
+    eps: float
+    groups: int = 32
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, temb):
+        B, T, H, W, C = x.shape
+        conv = lambda feats, k, name: nn.Conv(  # noqa: E731
+            feats, (k, k), padding=((k // 2, k // 2),) * 2, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+        h = _group_norm(x.reshape(B * T, H, W, C), "norm1", self.groups, self.eps, self.param_dtype, self.dtype)
+        h = conv(self.out_channels, 3, "conv1")(nn.silu(h)).reshape(B, T, H, W, self.out_channels)
+        t = nn.Dense(self.out_channels, dtype=self.dtype, param_dtype=self.param_dtype,
+                     name="time_emb_proj")(nn.silu(temb).astype(self.dtype))
+        h = h + t[:, None, None, None, :]
+        h = _group_norm(h.reshape(B * T, H, W, self.out_channels), "norm2", self.groups, self.eps,
+                        self.param_dtype, self.dtype)
+        h = conv(self.out_channels, 3, "conv2")(nn.silu(h)).reshape(B, T, H, W, self.out_channels)
+        if C != self.out_channels:
+            x = conv(self.out_channels, 1, "conv_shortcut")(x.astype(self.dtype))
+        return x.astype(self.dtype) + h
+
+
+class TemporalResnetBlock(nn.Module):
+    """Temporal ResBlock (diffusers ``TemporalResnetBlock``): 3x1x1 convs along T.
+
+    GroupNorm statistics span all frames (the reference norms a (B, C, T, H, W) tensor).
+    """
+
+    out_channels: int
+    eps: float
+    groups: int = 32
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, temb):
+        C = x.shape[-1]
+        conv = lambda feats, k, name: nn.Conv(  # noqa: E731
+            feats, (k, 1, 1), padding=((k // 2, k // 2), (0, 0), (0, 0)), dtype=self.dtype,
+            param_dtype=self.param_dtype, name=name)
+        h = _group_norm(x, "norm1", self.groups, self.eps, self.param_dtype, self.dtype)
+        h = conv(self.out_channels, 3, "conv1")(nn.silu(h))
+        t = nn.Dense(self.out_channels, dtype=self.dtype, param_dtype=self.param_dtype,
+                     name="time_emb_proj")(nn.silu(temb).astype(self.dtype))
+        h = h + t[:, None, None, None, :]
+        h = _group_norm(h, "norm2", self.groups, self.eps, self.param_dtype, self.dtype)
+        h = conv(self.out_channels, 3, "conv2")(nn.silu(h))
+        if C != self.out_channels:
+            x = conv(self.out_channels, 1, "conv_shortcut")(x.astype(self.dtype))
+        return x.astype(self.dtype) + h
+
+
+class SpatioTemporalResBlock(nn.Module):
+    """diffusers ``SpatioTemporalResBlock``: spatial block, temporal block, alpha mix."""
+
+    out_channels: int
+    eps: float
+    groups: int = 32
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, temb):  # x (B,T,H,W,Cin), temb (B, D) -> (B,T,H,W,Cout)
+        kw = dict(out_channels=self.out_channels, eps=self.eps, groups=self.groups, dtype=self.dtype,
+                  param_dtype=self.param_dtype)
+        h = ResnetBlock2D(name="spatial_res_block", **kw)(x, temb)
+        ht = TemporalResnetBlock(name="temporal_res_block", **kw)(h, temb)
+        return AlphaBlender(0.5, self.param_dtype, name="time_mixer")(h, ht)
+
+
+class Attention(nn.Module):
+    """Multi-head attention (diffusers ``Attention``: to_q/to_k/to_v without bias, to_out.0).
+
+    x: (*lead, Sq, C) queries; context: (*lead_c, Sk, D) keys/values (None: self-attention),
+    ``lead_c`` broadcastable to ``lead``. Returns (*lead, Sq, C).
+    """
+
+    heads: int
+    dim_head: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    impl: str | None = "auto"
+
+    @nn.compact
+    def __call__(self, x, context=None):
+        inner = self.heads * self.dim_head
+        dense = lambda feats, name, bias=False: nn.Dense(  # noqa: E731
+            feats, use_bias=bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+        ctx = x if context is None else context.astype(self.dtype)
+        lead, Sq, C = x.shape[:-2], x.shape[-2], x.shape[-1]
+        q = dense(inner, "to_q")(x)
+        k = dense(inner, "to_k")(ctx)
+        v = dense(inner, "to_v")(ctx)
+        Sk = k.shape[-2]
+        if Sk == 1:
+            # softmax over a single key is exactly 1: the output is that key's value.
+            o = jnp.broadcast_to(v, lead + (1, inner))
+            o = jnp.broadcast_to(o, lead + (Sq, inner))
+        else:
+            k = jnp.broadcast_to(k, lead + (Sk, inner))
+            v = jnp.broadcast_to(v, lead + (Sk, inner))
+            n = int(np.prod(lead)) if lead else 1
+            q4 = q.reshape(n, Sq, self.heads, self.dim_head)
+            k4 = k.reshape(n, Sk, self.heads, self.dim_head)
+            v4 = v.reshape(n, Sk, self.heads, self.dim_head)
+            impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head)
+            try:
+                o = jax.nn.dot_product_attention(q4, k4, v4, implementation=impl)
+            except NotImplementedError:
+                if self.impl == "cudnn":  # asked for explicitly: let it fail loudly
+                    raise
+                o = jax.nn.dot_product_attention(q4, k4, v4, implementation="xla")
+            o = o.reshape(lead + (Sq, inner))
+        return dense(C, "to_out_0", bias=True)(o)
+
+
+class GEGLU(nn.Module):
+    """diffusers ``GEGLU``: proj to 2*features, split (h, gate), h * gelu(gate) (exact erf gelu)."""
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
+        h, gate = jnp.split(h, 2, axis=-1)
+        return h * nn.gelu(gate, approximate=False)
+
+
+class FeedForward(nn.Module):
+    """diffusers ``FeedForward`` with GEGLU: net.0.proj (2 x inner) -> h * gelu(gate) -> net.2."""
+
+    dim_out: int
+    mult: int = 4
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        inner = x.shape[-1] * self.mult
+        h = GEGLU(inner, self.dtype, self.param_dtype, name="net_0")(x)
+        return nn.Dense(self.dim_out, dtype=self.dtype, param_dtype=self.param_dtype, name="net_2")(h)
+
+
+class BasicTransformerBlock(nn.Module):
+    """Spatial transformer block: self-attn over H*W, cross-attn to the frame's context, FF.
+
+    x (B, T, HW, C); context (B, Tc, L, D) with Tc in {1, T}.
+    """
+
+    heads: int
+    dim_head: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    impl: str | None = "auto"
+
+    @nn.compact
+    def __call__(self, x, context):
+        C = x.shape[-1]
+        att = dict(heads=self.heads, dim_head=self.dim_head, dtype=self.dtype, param_dtype=self.param_dtype,
+                   impl=self.impl)
+        ln = lambda h, name: _layer_norm(h, name, self.param_dtype, self.dtype)  # noqa: E731
+        x = x + Attention(name="attn1", **att)(ln(x, "norm1"))
+        x = x + Attention(name="attn2", **att)(ln(x, "norm2"), context)
+        x = x + FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype, name="ff")(ln(x, "norm3"))
+        return x
+
+
+class TemporalBasicTransformerBlock(nn.Module):
+    """Temporal transformer block: ff_in, self-attn over T, cross-attn, FF.
+
+    x (B, T, HW, C); context (B, Tc, L, D). ``temporal_context`` picks which context a
+    token attends to (module docstring).
+    """
+
+    heads: int
+    dim_head: int
+    temporal_context: str = "first_frame"
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    impl: str | None = "auto"
+
+    @nn.compact
+    def __call__(self, x, context):
+        B, T, S, C = x.shape
+        att = dict(heads=self.heads, dim_head=self.dim_head, dtype=self.dtype, param_dtype=self.param_dtype,
+                   impl=self.impl)
+        ln = lambda h, name: _layer_norm(h, name, self.param_dtype, self.dtype)  # noqa: E731
+        ff = lambda name: FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype, name=name)  # noqa: E731
+        # time_mix_inner_dim == dim in SVD, so ff_in and ff are residual
+        x = x + ff("ff_in")(ln(x, "norm_in"))
+        h = jnp.swapaxes(ln(x, "norm1"), 1, 2)                      # (B, HW, T, C)
+        x = x + jnp.swapaxes(Attention(name="attn1", **att)(h), 1, 2)
+        h = ln(x, "norm2")
+        if self.temporal_context == "first_frame":
+            a = Attention(name="attn2", **att)(h.reshape(B, T * S, C), context[:, 0]).reshape(B, T, S, C)
+        else:
+            a = Attention(name="attn2", **att)(h, context)
+        x = x + a
+        return x + ff("ff")(ln(x, "norm3"))
+
+
+class TransformerSpatioTemporalModel(nn.Module):
+    """diffusers ``TransformerSpatioTemporalModel``. x (B,T,H,W,C), context (B,Tc,L,D)."""
+
+    heads: int
+    num_layers: int = 1
+    temporal_context: str = "first_frame"
+    groups: int = 32
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    impl: str | None = "auto"
+
+    @nn.compact
+    def __call__(self, x, context):
+        B, T, H, W, C = x.shape
+        dim_head = C // self.heads
+        inner = self.heads * dim_head
+        dense = lambda feats, name: nn.Dense(feats, dtype=self.dtype, param_dtype=self.param_dtype,  # noqa: E731
+                                             name=name)
+        residual = x
+        h = _group_norm(x.reshape(B * T, H, W, C), "norm", self.groups, 1e-6, self.param_dtype, self.dtype)
+        h = dense(inner, "proj_in")(h.reshape(B, T, H * W, C))
+        # frame-index position embedding, (T, C)
+        pos = TimestepEmbedding(4 * C, C, self.param_dtype, name="time_pos_embed")(
+            timestep_embedding(jnp.arange(T), C)).astype(self.dtype)
+        mixer = AlphaBlender(0.5, self.param_dtype, name="time_mixer")
+        blk = dict(heads=self.heads, dim_head=dim_head, dtype=self.dtype, param_dtype=self.param_dtype,
+                   impl=self.impl)
+        for i in range(self.num_layers):
+            h = BasicTransformerBlock(name=f"transformer_blocks_{i}", **blk)(h, context)
+            hm = TemporalBasicTransformerBlock(temporal_context=self.temporal_context,
+                                               name=f"temporal_transformer_blocks_{i}", **blk)(
+                h + pos[None, :, None, :], context)
+            h = mixer(h, hm)
+        h = dense(C, "proj_out")(h).reshape(B, T, H, W, C)
+        return h + residual.astype(self.dtype)
+
+
+class Downsample2D(nn.Module):
+    """3x3 stride-2 conv (padding 1). (B,T,H,W,C) -> (B,T,ceil(H/2),ceil(W/2),C)."""
+
+    channels: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Conv(self.channels, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)), dtype=self.dtype,
+                       param_dtype=self.param_dtype, name="conv")(x)
+
+
+class Upsample2D(nn.Module):
+    """Nearest resize to ``size`` (2x unless the skip says otherwise) then a 3x3 conv."""
+
+    channels: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, size):
+        x = _upsample_nearest(x, size)
+        return nn.Conv(self.channels, (3, 3), padding=((1, 1), (1, 1)), dtype=self.dtype,
+                       param_dtype=self.param_dtype, name="conv")(x)
+
+
+class _Block(nn.Module):
+    """A down / mid / up stage: resnets_i (+ attentions_i) (+ down/upsamplers_0)."""
+
+    cfg: UNetConfig
+    kind: str              # "down" | "mid" | "up"
+    out_channels: int
+    num_layers: int
+    has_attention: bool
+    heads: int
+    transformer_layers: int
+    eps: float
+    resample: bool
+
+    def _factories(self):
+        cfg = self.cfg
+        dt, pdt = jnp.dtype(cfg.dtype), jnp.dtype(cfg.param_dtype)
+        Res = nn.remat(SpatioTemporalResBlock) if cfg.remat else SpatioTemporalResBlock
+        Tr = nn.remat(TransformerSpatioTemporalModel) if cfg.remat else TransformerSpatioTemporalModel
+        res = lambda i: Res(self.out_channels, self.eps, cfg.norm_num_groups, dt, pdt,  # noqa: E731
+                            name=f"resnets_{i}")
+        attn = lambda i: Tr(self.heads, self.transformer_layers, cfg.temporal_context,  # noqa: E731
+                            cfg.norm_num_groups, dt, pdt, cfg.attention_impl, name=f"attentions_{i}")
+        return res, attn, dt, pdt
+
+    @nn.compact
+    def __call__(self, x, temb, context, skips=None, upsample_size=None):
+        res, attn, dt, pdt = self._factories()
+        if self.kind == "down":
+            outs = []
+            for i in range(self.num_layers):
+                x = res(i)(x, temb)
+                if self.has_attention:
+                    x = attn(i)(x, context)
+                outs.append(x)
+            if self.resample:
+                x = Downsample2D(self.out_channels, dt, pdt, name="downsamplers_0")(x)
+                outs.append(x)
+            return x, outs
+        if self.kind == "mid":
+            x = res(0)(x, temb)
+            for i in range(self.num_layers):
+                x = attn(i)(x, context)
+                x = res(i + 1)(x, temb)
+            return x
+        # up
+        skips = list(skips)
+        for i in range(self.num_layers):
+            s = skips.pop()
+            x = jnp.concatenate([x.astype(dt), s.astype(dt)], axis=-1)
+            x = res(i)(x, temb)
+            if self.has_attention:
+                x = attn(i)(x, context)
+        if self.resample:
+            x = Upsample2D(self.out_channels, dt, pdt, name="upsamplers_0")(x, upsample_size)
+        return x
+
+
+class SpatioTemporalUNet(nn.Module):
+    """SVD's denoiser.
+
+    ``SpatioTemporalUNet(cfg).apply({"params": p}, sample, timesteps, context, added_time_ids)``
+
+    Args:
+      sample: (B, T, H, W, in_channels) NHWC frames (noisy latents, already scaled by c_in,
+        concatenated with the conditioning latent along C).
+      timesteps: (B,) or scalar: what diffusers' UNet receives as ``timestep`` (c_noise).
+      context: (B, L, D) shared or (B, T, L, D) per-frame cross-attention context.
+      added_time_ids: (B, n_ids) micro-conditioning (fps_id, motion_bucket_id, cond_aug).
+    Returns:
+      (B, T, H, W, out_channels) float32.
+    """
+
+    cfg: UNetConfig
+
+    @nn.compact
+    def __call__(self, sample, timesteps, context, added_time_ids):
+        cfg = self.cfg
+        dt, pdt = jnp.dtype(cfg.dtype), jnp.dtype(cfg.param_dtype)
+        sample = jnp.asarray(sample)
+        if sample.ndim != 5 or sample.shape[-1] != cfg.in_channels:
+            raise ValueError(f"sample: expected (B, T, H, W, {cfg.in_channels}), got {sample.shape}")
+        B, T, H, W, _ = sample.shape
+        timesteps = jnp.asarray(timesteps)
+        if timesteps.ndim == 0:
+            timesteps = jnp.broadcast_to(timesteps, (B,))
+        if timesteps.shape not in ((B,), (1,)):
+            raise ValueError(f"timesteps: expected shape ({B},) or (), got {timesteps.shape}")
+        timesteps = jnp.broadcast_to(timesteps, (B,))
+        context = jnp.asarray(context)
+        if context.ndim == 3:
+            context = context[:, None]
+        if context.ndim != 4 or context.shape[0] != B or context.shape[1] not in (1, T) \
+                or context.shape[-1] != cfg.cross_attention_dim:
+            raise ValueError(
+                f"context: expected (B={B}, L, {cfg.cross_attention_dim}) or (B, T={T}, L, "
+                f"{cfg.cross_attention_dim}), got {context.shape}")
+        added_time_ids = jnp.asarray(added_time_ids)
+        if added_time_ids.shape != (B, cfg.num_added_time_ids):
+            raise ValueError(f"added_time_ids: expected ({B}, {cfg.num_added_time_ids}), got {added_time_ids.shape}")
+
+        # 1. time embedding + micro-conditioning, (B, 4*C0), fp32
+        c0 = cfg.block_out_channels[0]
+        emb = TimestepEmbedding(cfg.time_embed_dim, param_dtype=pdt, name="time_embedding")(
+            timestep_embedding(timesteps, c0))
+        ids = timestep_embedding(added_time_ids.reshape(-1), cfg.addition_time_embed_dim).reshape(B, -1)
+        emb = emb + TimestepEmbedding(cfg.time_embed_dim, param_dtype=pdt, name="add_embedding")(ids)
+
+        # 2. down
+        x = nn.Conv(c0, (3, 3), padding=((1, 1), (1, 1)), dtype=dt, param_dtype=pdt, name="conv_in")(sample)
+        skips = [x]
+        n = len(cfg.block_out_channels)
+        for i, btype in enumerate(cfg.down_block_types):
+            blk = _Block(cfg, "down", cfg.block_out_channels[i], cfg.layers_per_block[i], btype == DOWN_CROSS,
+                         cfg.num_attention_heads[i], cfg.transformer_layers_per_block[i],
+                         1e-6 if btype == DOWN_CROSS else 1e-5, i < n - 1, name=f"down_blocks_{i}")
+            x, outs = blk(x, emb, context)
+            skips.extend(outs)
+
+        # 3. mid
+        x = _Block(cfg, "mid", cfg.block_out_channels[-1], 1, True, cfg.num_attention_heads[-1],
+                   cfg.transformer_layers_per_block[-1], 1e-5, False, name="mid_block")(x, emb, context)
+
+        # 4. up
+        rev = lambda t: tuple(reversed(t))  # noqa: E731
+        for i, btype in enumerate(cfg.up_block_types):
+            nl = rev(cfg.layers_per_block)[i] + 1
+            mine, skips = skips[-nl:], skips[:-nl]
+            final = i == n - 1
+            size = None if final else tuple(skips[-1].shape[2:4])
+            x = _Block(cfg, "up", rev(cfg.block_out_channels)[i], nl, btype == UP_CROSS,
+                       rev(cfg.num_attention_heads)[i], rev(cfg.transformer_layers_per_block)[i], 1e-6,
+                       not final, name=f"up_blocks_{i}")(x, emb, context, mine, size)
+
+        # 5. out
+        x = _group_norm(x.reshape(B * T, H, W, c0), "conv_norm_out", cfg.norm_num_groups, 1e-5, pdt, dt)
+        x = nn.Conv(cfg.out_channels, (3, 3), padding=((1, 1), (1, 1)), dtype=dt, param_dtype=pdt,
+                    name="conv_out")(nn.silu(x))
+        return x.reshape(B, T, H, W, cfg.out_channels).astype(jnp.float32)
+
+
+# ---------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------
+
+
+def _dummy_inputs(cfg: UNetConfig, batch: int = 1, frames: int = 2):
+    f = 2 ** (len(cfg.block_out_channels) - 1)
+    s = jax.ShapeDtypeStruct
+    return (
+        s((batch, frames, 2 * f, 2 * f, cfg.in_channels), jnp.float32),
+        s((batch,), jnp.float32),
+        s((batch, 1, cfg.cross_attention_dim), jnp.float32),
+        s((batch, cfg.num_added_time_ids), jnp.float32),
+    )
+
+
+def init_params(cfg: UNetConfig, key) -> dict:
+    """Random params: kernels ~ N(0, 1/fan_in) (LeCun normal), biases 0, norm scales 1, mix
+    factors 0.5 (the reference's initial alpha).
+
+    Built from one normal draw sliced into leaves inside a single jit: ``model.init`` would
+    compile one truncated-normal program per distinct shape (minutes for the full model).
+    """
+    shapes = param_shapes(cfg)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+    names = [jax.tree_util.keystr(p) for p, _ in flat]
+    leaves = [x for _, x in flat]
+    pdt = jnp.dtype(cfg.param_dtype)
+    is_kernel = [n.endswith("['kernel']") for n in names]
+    total = sum(int(np.prod(x.shape)) for x, k in zip(leaves, is_kernel) if k)
+
+    def build(key):
+        noise = jax.random.normal(key, (total,), pdt)
+        out, off = [], 0
+        for name, x, kern in zip(names, leaves, is_kernel):
+            size = int(np.prod(x.shape))
+            if kern:
+                fan_in = int(np.prod(x.shape[:-1]))
+                out.append((noise[off:off + size] / np.sqrt(fan_in)).reshape(x.shape).astype(pdt))
+                off += size
+            elif name.endswith("['scale']"):
+                out.append(jnp.ones(x.shape, pdt))
+            elif name.endswith("['mix_factor']"):
+                out.append(jnp.full(x.shape, 0.5, pdt))
+            else:
+                out.append(jnp.zeros(x.shape, pdt))
+        return jax.tree_util.tree_unflatten(treedef, out)
+
+    return jax.jit(build)(key)
+
+
+def param_shapes(cfg: UNetConfig) -> dict:
+    """Param pytree of ``jax.ShapeDtypeStruct`` (nothing materialised)."""
+    model = SpatioTemporalUNet(cfg)
+    return jax.eval_shape(model.init, jax.random.PRNGKey(0), *_dummy_inputs(cfg))["params"]
+
+
+def count_params(tree) -> int:
+    return int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree)))

@@ -1,0 +1,135 @@
+"""The whole generation pipeline against diffusers' StableVideoDiffusionPipeline (tiny random models)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from dreamitate_jax.video import pipeline as P
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _torch_single_thread():
+    # torch's intra-op thread pool spin-waits on a shared, oversubscribed CPU (100x slower here)
+    try:
+        import torch
+    except ImportError:
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _rel(a, b):
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+T, HW, STEPS = 5, 16, 4
+
+
+@pytest.fixture(scope="module")
+def ref_pipe(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    transformers = pytest.importorskip("transformers")
+    from dreamitate_jax.video.unet import UNetConfig
+
+    torch.manual_seed(0)
+    ucfg = UNetConfig.tiny(num_frames=T)
+    unet = diffusers.UNetSpatioTemporalConditionModel(**ucfg.to_diffusers_config())
+    vae = diffusers.AutoencoderKLTemporalDecoder(
+        down_block_types=["DownEncoderBlock2D"] * 2, block_out_channels=[32, 64], layers_per_block=1, latent_channels=4)
+    clip = transformers.CLIPVisionModelWithProjection(transformers.CLIPVisionConfig(
+        hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, image_size=224,
+        patch_size=32, projection_dim=ucfg.cross_attention_dim, hidden_act="gelu"))
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # move every param off its constant init
+        for m in (unet, vae, clip):
+            for p in m.parameters():
+                p.add_(0.1 * torch.randn(p.shape, generator=g) * (1.0 if p.ndim <= 1 else p.std().clamp(min=1e-3)))
+    sch = diffusers.EulerDiscreteScheduler(
+        num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
+        prediction_type="v_prediction", interpolation_type="linear", use_karras_sigmas=True,
+        sigma_min=0.002, sigma_max=700.0, timestep_spacing="leading", timestep_type="continuous", steps_offset=1)
+    pipe = diffusers.StableVideoDiffusionPipeline(
+        vae=vae.eval(), image_encoder=clip.eval(), unet=unet.eval(), scheduler=sch,
+        feature_extractor=transformers.CLIPImageProcessor())
+    d = tmp_path_factory.mktemp("svd")
+    pipe.save_pretrained(d, safe_serialization=True)
+    return pipe, str(d)
+
+
+@pytest.mark.parity
+@pytest.mark.slow
+def test_generate_matches_diffusers_pipeline(ref_pipe):
+    torch = pytest.importorskip("torch")
+    Image = pytest.importorskip("PIL.Image")
+
+    pipe, d = ref_pipe
+    cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
+    img = np.random.default_rng(0).integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
+    noise = np.random.default_rng(1).normal(size=(1, T, HW // 2, HW // 2, 4)).astype(np.float32)
+    with torch.no_grad():
+        ref = pipe(Image.fromarray(img), height=HW, width=HW, num_frames=T, num_inference_steps=STEPS,
+                   min_guidance_scale=1.0, max_guidance_scale=2.5, fps=7, motion_bucket_id=127,
+                   noise_aug_strength=0.0, decode_chunk_size=2,
+                   latents=torch.from_numpy(noise).permute(0, 1, 4, 2, 3), output_type="pt").frames
+    ref = ref.permute(0, 1, 3, 4, 2).numpy()[0]  # (T, H, W, 3) in [0, 1]
+    # the same image for both views == diffusers' single-image conditioning
+    out = P.generate_jit(params, cfg, img, img, jax.random.PRNGKey(0), num_steps=STEPS, guidance=(1.0, 2.5),
+                         fps_id=6, motion_bucket_id=127, cond_aug=0.0, noise=jnp.asarray(noise), output="float")
+    assert out.shape == (T, HW, HW, 3)
+    assert _rel(out, ref) <= 1e-4
+    u8 = P.frames_to_uint8(out)  # what output="uint8" returns
+    assert u8.dtype == jnp.uint8
+    assert np.abs(np.asarray(u8, np.int32) - np.round(ref * 255).astype(np.int32)).max() <= 1
+
+
+@pytest.mark.parity
+def test_stereo_conditioning_follows_views(ref_pipe):
+    torch = pytest.importorskip("torch")
+    Image = pytest.importorskip("PIL.Image")
+
+    pipe, d = ref_pipe
+    cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
+    r = np.random.default_rng(2)
+    im1 = r.integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
+    im2 = r.integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
+    cond = jax.jit(lambda p, a, b: P.build_conditioning(p, cfg, a, b, jax.random.PRNGKey(0), cond_aug=0.0))(
+        params, P.images_to_unit_range(im1)[None], P.images_to_unit_range(im2)[None])
+    with torch.no_grad():
+        refs = []
+        for im in (im1, im2):
+            emb = pipe._encode_image(Image.fromarray(im), "cpu", 1, False)[:, 0].numpy()  # (1, D)
+            x = pipe.video_processor.preprocess(Image.fromarray(im), height=HW, width=HW)
+            lat = pipe.vae.encode(x).latent_dist.mode().permute(0, 2, 3, 1).numpy()  # unscaled
+            refs.append((emb, lat))
+    view = [0, 0, 0, 1, 1]
+    for t in range(T):
+        emb, lat = refs[view[t]]
+        assert _rel(cond.context[0, t, 0], emb[0]) <= 1e-4
+        assert _rel(cond.concat[0, t], lat[0]) <= 1e-4
+    np.testing.assert_allclose(np.asarray(cond.added_time_ids), [[6.0, 127.0, 0.0]])
+    # training targets: scaled posterior mode of every frame
+    clip = np.stack([im1, im2, im1]).astype(np.float32)[None] / 127.5 - 1.0  # (1, 3, H, W, 3)
+    z = P.encode_video(params, cfg, jnp.asarray(clip))
+    with torch.no_grad():
+        zr = pipe.vae.encode(torch.from_numpy(clip[0]).permute(0, 3, 1, 2)).latent_dist.mode()
+    assert _rel(z[0], zr.permute(0, 2, 3, 1).numpy() * 0.18215) <= 1e-4
+
+
+def test_generate_rejects_bad_inputs():
+    from dreamitate_jax.video import embedder, vae
+    from dreamitate_jax.video.unet import UNetConfig
+
+    with pytest.raises(ValueError, match="cross_attention_dim"):
+        P.PipelineConfig(UNetConfig.tiny(), vae.VAEConfig.tiny(), embedder.SmallImageEncoderConfig(context_dim=7))
+    with pytest.raises(ValueError, match="split"):
+        P.PipelineConfig(UNetConfig.tiny(), vae.VAEConfig.tiny(),
+                         embedder.SmallImageEncoderConfig(context_dim=32), num_frames=5, split=5)
+

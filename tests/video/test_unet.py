@@ -1,0 +1,219 @@
+"""Parity of our flax SVD UNet with diffusers' UNetSpatioTemporalConditionModel (CPU, fp32).
+
+The reference is a small random-weight diffusers model saved with ``save_pretrained`` and
+loaded through ``dreamitate_jax.video.weights.load_unet``. All its params are perturbed with
+``torch.randn`` (diffusers initialises the alpha mixers to 0.5, norms to 1/0 and some
+projections to zero; left like that, whole branches would be invisible to the test).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamitate_jax.video import weights
+from dreamitate_jax.video.unet import SpatioTemporalUNet, UNetConfig, count_params, param_shapes
+
+SVD_PARAMS = 1_524_623_082
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+@pytest.fixture(scope="module")
+def ref(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    torch.manual_seed(0)
+    cfg = UNetConfig.tiny()
+    model = diffusers.UNetSpatioTemporalConditionModel(**cfg.to_diffusers_config()).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            # vectors (norm affines, biases, mix factors) get a large kick, matrices a small one
+            p.add_(torch.randn_like(p) * (0.5 if p.ndim <= 1 else 0.1))
+    d = tmp_path_factory.mktemp("tiny_unet")
+    model.save_pretrained(d, safe_serialization=True)
+    cfg, params = weights.load_unet(d)
+    return model, str(d), cfg, params
+
+
+def _inputs(rng, B, T, H, W, L, D, per_frame):
+    x = rng.standard_normal((B, T, 8, H, W)).astype(np.float32)           # torch layout (B,T,C,H,W)
+    ts = rng.uniform(-2.0, 2.0, (B,)).astype(np.float32)                  # c_noise = ln(sigma)/4
+    shape = (B, T, L, D) if per_frame else (B, L, D)
+    ctx = rng.standard_normal(shape).astype(np.float32)
+    ids = np.stack([rng.integers(3, 30, B), rng.integers(1, 255, B), rng.uniform(0, 0.2, B)], 1).astype(np.float32)
+    return x, ts, ctx, ids
+
+
+def _torch_ref(model, x, ts, ctx_shared, ids, per_frame_ctx=None, temporal_per_frame=False):
+    """diffusers forward. With per_frame_ctx (B,T,L,D), every block gets the per-frame
+    encoder_hidden_states (B*T, L, D) (as sgm's VideoUNet gets them); with
+    temporal_per_frame, the temporal blocks' attn2 also uses each frame's own context."""
+    import torch
+
+    hooks, swapped = [], []
+    if per_frame_ctx is not None:
+        B, T, L, D = per_frame_ctx.shape
+        pf = torch.from_numpy(per_frame_ctx)
+        flat = pf.reshape(B * T, L, D)
+
+        def pre(mod, args, kwargs):
+            kwargs = dict(kwargs)
+            if "encoder_hidden_states" in kwargs:
+                kwargs["encoder_hidden_states"] = flat
+            return args, kwargs
+
+        blocks = list(model.down_blocks) + [model.mid_block] + list(model.up_blocks)
+        for blk in blocks:
+            if getattr(blk, "has_cross_attention", False):
+                hooks.append(blk.register_forward_pre_hook(pre, with_kwargs=True))
+
+        if temporal_per_frame:
+            class PerFrameAttn(torch.nn.Module):
+                def __init__(self, inner):
+                    super().__init__()
+                    self.inner = inner
+
+                def forward(self, hidden_states, encoder_hidden_states=None, **kw):
+                    n, t, c = hidden_states.shape                 # (B*HW, T, C), b-major
+                    hw = n // B
+                    q = hidden_states.reshape(n * t, 1, c)
+                    kv = pf[:, None].expand(B, hw, T, L, D).reshape(n * t, L, D)
+                    return self.inner(q, encoder_hidden_states=kv).reshape(n, t, c)
+
+            for mod in model.modules():
+                if type(mod).__name__ == "TransformerSpatioTemporalModel":
+                    for tb in mod.temporal_transformer_blocks:
+                        swapped.append((tb, tb.attn2))
+                        tb.attn2 = PerFrameAttn(tb.attn2)
+    try:
+        with torch.no_grad():
+            out = model(torch.from_numpy(x), torch.from_numpy(ts), torch.from_numpy(ctx_shared),
+                        torch.from_numpy(ids)).sample
+    finally:
+        for h in hooks:
+            h.remove()
+        for tb, a in swapped:
+            tb.attn2 = a
+    return out.numpy().transpose(0, 1, 3, 4, 2)                          # -> (B,T,H,W,C)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(cfg):
+    # -O0 backend: halves XLA:CPU compile time of the test model; numerics unchanged
+    return jax.jit(SpatioTemporalUNet(cfg).apply, compiler_options={"xla_backend_optimization_level": 0})
+
+
+def _ours(cfg, params, x, ts, ctx, ids):
+    f = _jitted(cfg)
+    return np.asarray(f({"params": params}, jnp.asarray(x.transpose(0, 1, 3, 4, 2)), ts, ctx, ids))
+
+
+@pytest.mark.parity
+def test_config_and_shared_context_parity(ref):
+    """load_unet reproduces the config; shared (B, L, D) context, L=3: matches diffusers."""
+    model, d, cfg, params = ref
+    assert cfg == UNetConfig.tiny()
+    assert count_params(params) == sum(p.numel() for p in model.parameters())
+    x, ts, ctx, ids = _inputs(np.random.default_rng(1), B=2, T=5, H=8, W=8, L=3, D=32, per_frame=False)
+    want = _torch_ref(model, x, ts, ctx, ids)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert got.shape == (2, 5, 8, 8, 4) and got.dtype == np.float32
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+
+
+@pytest.mark.parity
+def test_per_frame_context_first_frame_parity(ref):
+    """Per-frame (B, T, L, D) context in the default mode equals diffusers/sgm fed per-frame
+    encoder_hidden_states (temporal layers see frame 0's context); with all frames' contexts
+    equal it equals diffusers' shared-context output."""
+    model, d, cfg, params = ref
+    assert cfg.temporal_context == "first_frame"
+    x, ts, ctx, ids = _inputs(np.random.default_rng(2), B=2, T=5, H=8, W=8, L=3, D=32, per_frame=True)
+    want = _torch_ref(model, x, ts, ctx[:, 0], ids, per_frame_ctx=ctx)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+    # the per-frame contexts must matter (else the check above proves nothing)
+    shared = _torch_ref(model, x, ts, ctx[:, 0], ids)
+    assert _rel(shared, want) > 1e-2
+
+    same = np.broadcast_to(ctx[:, :1], ctx.shape).copy()
+    got_same = _ours(cfg, params, x, ts, same, ids)
+    assert _rel(got_same, shared) <= 1e-4, _rel(got_same, shared)
+
+
+@pytest.mark.parity
+def test_per_frame_temporal_mode_odd_size_remat_parity(ref):
+    """temporal_context='per_frame' (each frame's temporal cross-attention uses its own
+    context) vs diffusers with its temporal attn2 fed per frame; H, W = 7, 6 (not a multiple
+    of the downsampling factor -> diffusers' forced upsample size), L = 1, remat=True."""
+    model, d, _, _ = ref
+    cfg, params = weights.load_unet(d, temporal_context="per_frame", remat=True)
+    x, ts, ctx, ids = _inputs(np.random.default_rng(3), B=1, T=4, H=7, W=6, L=1, D=32, per_frame=True)
+    want = _torch_ref(model, x, ts, ctx[:, 0], ids, per_frame_ctx=ctx, temporal_per_frame=True)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert got.shape == (1, 4, 7, 6, 4)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+    first = _torch_ref(model, x, ts, ctx[:, 0], ids, per_frame_ctx=ctx)
+    assert _rel(first, want) > 1e-3
+    # the remat config also traces under grad (training path), without running it
+    loss = lambda p: jnp.sum(SpatioTemporalUNet(cfg).apply(  # noqa: E731
+        {"params": p}, jnp.zeros((1, 2, 4, 4, 8)), jnp.zeros((1,)), jnp.zeros((1, 2, 1, 32)), jnp.zeros((1, 3))))
+    g = jax.eval_shape(jax.grad(loss), params)
+    assert jax.tree_util.tree_structure(g) == jax.tree_util.tree_structure(params)
+
+
+def test_svd_param_count():
+    """svd()/svd_xt() have exactly SVD's 1,524,623,082 params (jax.eval_shape, nothing allocated)."""
+    n = count_params(param_shapes(UNetConfig.svd()))
+    assert n == SVD_PARAMS
+    assert UNetConfig.svd_xt().num_frames == 25 and dataclasses.replace(UNetConfig.svd_xt(), num_frames=14) == \
+        UNetConfig.svd()
+
+
+@pytest.mark.parity
+def test_svd_param_count_matches_diffusers_meta():
+    """diffusers' own SVD-config model (on the meta device: no memory) has the same count and
+    from_diffusers_config() of its config gives our svd_xt() architecture."""
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    with torch.device("meta"):
+        m = diffusers.UNetSpatioTemporalConditionModel(num_frames=25, sample_size=96)
+    assert sum(p.numel() for p in m.parameters()) == SVD_PARAMS
+    assert UNetConfig.from_diffusers_config(dict(m.config)) == UNetConfig.svd_xt()
+
+
+def test_bf16_compute_traces_with_fp32_params():
+    """dtype=bfloat16 keeps params fp32 and returns fp32 (B, T, H, W, C_out)."""
+    cfg = UNetConfig.tiny(dtype="bfloat16")
+    p = param_shapes(cfg)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(p)} == {jnp.dtype(jnp.float32)}
+    out = jax.eval_shape(SpatioTemporalUNet(cfg).apply, {"params": p}, jnp.zeros((2, 3, 8, 8, 8)),
+                         jnp.zeros((2,)), jnp.zeros((2, 3, 1, 32)), jnp.zeros((2, 3)))
+    assert out.shape == (2, 3, 8, 8, 4) and out.dtype == jnp.float32
+
+
+def test_bad_inputs_raise():
+    cfg = UNetConfig.tiny()
+    p = param_shapes(cfg)
+    m = SpatioTemporalUNet(cfg)
+    ok = dict(sample=jnp.zeros((1, 2, 8, 8, 8)), timesteps=jnp.zeros((1,)), context=jnp.zeros((1, 1, 32)),
+              added_time_ids=jnp.zeros((1, 3)))
+    for field, bad in [("sample", jnp.zeros((1, 2, 8, 8, 5))), ("context", jnp.zeros((1, 3, 1, 32))),
+                       ("context", jnp.zeros((1, 1, 16))), ("added_time_ids", jnp.zeros((1, 2))),
+                       ("timesteps", jnp.zeros((3,)))]:
+        kw = dict(ok, **{field: bad})
+        with pytest.raises(ValueError, match=field):
+            jax.eval_shape(lambda kw=kw: m.apply({"params": p}, **kw))
+    with pytest.raises(ValueError, match="num_attention_heads"):
+        UNetConfig.tiny(num_attention_heads=(3, 4))
+    with pytest.raises(ValueError, match="_class_name"):
+        UNetConfig.from_diffusers_config({"_class_name": "UNet2DConditionModel"})

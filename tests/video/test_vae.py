@@ -1,0 +1,144 @@
+"""VAE parity against diffusers' AutoencoderKLTemporalDecoder (random weights, tiny config)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from dreamitate_jax.video import vae as V
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _torch_single_thread():
+    # torch's intra-op thread pool spin-waits on a shared, oversubscribed CPU (100x slower here)
+    try:
+        import torch
+    except ImportError:
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _rel(a, b):
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+TINY = dict(
+    in_channels=3,
+    out_channels=3,
+    down_block_types=["DownEncoderBlock2D"] * 2,
+    block_out_channels=[32, 64],
+    layers_per_block=2,
+    latent_channels=4,
+    sample_size=32,
+)
+
+
+@pytest.fixture(scope="module")
+def ref_vae(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    torch.manual_seed(0)
+    m = diffusers.AutoencoderKLTemporalDecoder(**TINY).eval()
+    # Perturb every parameter so constant initialisations (GroupNorm 1/0, mix_factor 0,
+    # zero biases) cannot hide a swapped or mis-transposed tensor.
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, p in m.named_parameters():
+            p.add_(0.2 * torch.randn(p.shape, generator=g) * (1.0 if p.ndim <= 1 else p.std().clamp(min=1e-3)))
+    d = tmp_path_factory.mktemp("vae")
+    m.save_pretrained(d, safe_serialization=True)
+    return m, str(d)
+
+
+@pytest.mark.parity
+def test_encoder_matches_diffusers(ref_vae):
+    torch = pytest.importorskip("torch")
+    m, d = ref_vae
+    cfg, params = V.load_vae(d)
+    assert cfg.block_out_channels == (32, 64) and cfg.scaling_factor == pytest.approx(0.18215)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, size=(3, 32, 40, 3)).astype(np.float32)  # (N, H, W, 3)
+    with torch.no_grad():
+        post = m.encode(torch.from_numpy(x).permute(0, 3, 1, 2)).latent_dist
+        ref_mean = post.mean.permute(0, 2, 3, 1).numpy()
+        ref_logvar = post.logvar.permute(0, 2, 3, 1).numpy()
+    mean, logvar = jax.jit(lambda p, a: V.encode(p, cfg, a))(params, jnp.asarray(x))
+    assert mean.shape == (3, 16, 20, 4)
+    assert _rel(mean, ref_mean) <= 1e-4
+    assert _rel(logvar, ref_logvar) <= 1e-4
+    # sampling uses exp(logvar / 2) as the std
+    s = V.posterior_sample(jax.random.PRNGKey(0), mean, logvar)
+    eps = (np.asarray(s) - ref_mean) / np.exp(0.5 * ref_logvar)
+    assert abs(eps.mean()) < 0.1 and abs(eps.std() - 1.0) < 0.1
+
+
+@pytest.mark.parity
+def test_temporal_decoder_chunked_matches_diffusers(ref_vae):
+    torch = pytest.importorskip("torch")
+    m, d = ref_vae
+    cfg, params = V.load_vae(d)
+    rng = np.random.default_rng(1)
+    T, chunk = 5, 2
+    lat = rng.normal(size=(1, T, 8, 12, 4)).astype(np.float32) * 0.18215  # scaled diffusion latents
+    # reference: diffusers' SVD decode_latents loop (decode_chunk_size=2)
+    z = torch.from_numpy(lat[0]).permute(0, 3, 1, 2) / 0.18215
+    outs = []
+    with torch.no_grad():
+        for i in range(0, T, chunk):
+            zz = z[i : i + chunk]
+            outs.append(m.decode(zz, num_frames=zz.shape[0]).sample)
+    ref = torch.cat(outs).permute(0, 2, 3, 1).numpy()[None]
+    out = jax.jit(lambda p, a: V.decode_diffusion_latents(p, cfg, a, chunk=chunk))(params, jnp.asarray(lat))
+    assert out.shape == (1, T, 16, 24, 3)
+    assert _rel(out, ref) <= 1e-4
+    # the chunk matters (temporal convs see one chunk): diffusers' whole-clip decode differs
+    with torch.no_grad():
+        whole = m.decode(z, num_frames=T).sample.permute(0, 2, 3, 1).numpy()[None]
+    assert _rel(whole, ref) > 1e-3
+
+
+def test_converter_refuses_bad_state_dict(ref_vae):
+    pytest.importorskip("torch")
+    m, d = ref_vae
+    cfg = V.VAEConfig.from_diffusers_config(TINY)
+    sd = {k: v.numpy() for k, v in m.state_dict().items()}
+    V.convert_vae_state_dict(sd, cfg)  # complete dict converts
+    missing = dict(sd)
+    missing.pop("encoder.conv_in.weight")
+    with pytest.raises(ValueError, match="missing"):
+        V.convert_vae_state_dict(missing, cfg)
+    extra = dict(sd, **{"encoder.bogus.weight": np.zeros(3, np.float32)})
+    with pytest.raises(ValueError, match="unexpected"):
+        V.convert_vae_state_dict(extra, cfg)
+    bad = dict(sd, **{"quant_conv.weight": np.zeros((8, 8, 3, 3), np.float32)})
+    with pytest.raises(ValueError, match="shape"):
+        V.convert_vae_state_dict(bad, cfg)
+
+
+def test_svd_config_values():
+    c = V.VAEConfig.svd()
+    assert c.block_out_channels == (128, 256, 512, 512)
+    assert c.latent_channels == 4 and c.layers_per_block == 2 and c.downsample_factor == 8
+    assert c.scaling_factor == 0.18215
+    with pytest.raises(ValueError, match="block_out_channels"):
+        V.VAEConfig(block_out_channels=(48,))
+
+
+@pytest.mark.parity
+def test_svd_config_param_count_matches_diffusers():
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    with torch.device("meta"):
+        m = diffusers.AutoencoderKLTemporalDecoder(
+            down_block_types=["DownEncoderBlock2D"] * 4, block_out_channels=[128, 256, 512, 512],
+            layers_per_block=2, latent_channels=4)
+    n_ref = sum(p.numel() for p in m.parameters())
+    n_ours = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(V.vae_param_shapes(V.VAEConfig.svd())))
+    assert n_ours == n_ref == 97_742_847
