@@ -33,6 +33,17 @@ def _cmd_demo(args) -> int:
     return run_demo(out_dir=args.out, seed=args.seed)
 
 
+def _cmd_generate(args) -> int:
+    from .realrig import generate_from_images, parse_size
+
+    info = generate_from_images(args.cam1, args.cam2, args.rig, args.checkpoint, args.out, size=parse_size(args.size),
+                                steps=args.steps, guidance=args.guidance, seed=args.seed, fps=args.fps,
+                                motion_bucket_id=args.motion_bucket_id)
+    print(f"wrote {args.out} ({info['num_frames']} frames: camera 1 then camera 2 from frame {info['split']}), "
+          f"its rig {info['rig']} and {info['video'].rsplit('.', 1)[0]}.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dreamitate", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -41,6 +52,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(fn=_cmd_demo)
+
+    g = sub.add_parser("generate", help="generate a stereo video of the task from two camera images (real rig)")
+    g.add_argument("--cam1", required=True, help="camera-1 image (the rig's cam1 resolution)")
+    g.add_argument("--cam2", required=True, help="camera-2 image")
+    g.add_argument("--rig", required=True, help="rig.json of the two cameras")
+    g.add_argument("--checkpoint", required=True, help="folder of a diffusers-format SVD pipeline (unet/, vae/, image_encoder/)")
+    g.add_argument("--out", required=True, help="output mp4 (a .rig.json and a .json are written beside it)")
+    g.add_argument("--size", default="768x448", help="model resolution WxH (the paper's: 768x448)")
+    g.add_argument("--steps", type=int, default=30)
+    g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance (paper 1.0: no unconditional pass)")
+    g.add_argument("--fps", type=int, default=6, help="fps_id micro-conditioning (the task's fps)")
+    g.add_argument("--motion-bucket-id", type=int, default=200)
+    g.add_argument("--seed", type=int, default=0)
+    g.set_defaults(fn=_cmd_generate)
 
     r = sub.add_parser("rig", help="inspect / validate a rig.json, or write the paper's default rig")
     rs = r.add_subparsers(dest="action", required=True)

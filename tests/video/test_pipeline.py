@@ -133,3 +133,34 @@ def test_generate_rejects_bad_inputs():
         P.PipelineConfig(UNetConfig.tiny(), vae.VAEConfig.tiny(),
                          embedder.SmallImageEncoderConfig(context_dim=32), num_frames=5, split=5)
 
+
+
+@pytest.mark.parity
+def test_cli_generate_real_rig(ref_pipe, tmp_path):
+    """`dreamitate generate` on two camera images: crops/resizes with the rig, writes the packed video + its rig."""
+    import cv2
+
+    from dreamitate_jax.camera import Intrinsics, StereoRig
+    from dreamitate_jax.cli import main
+    from dreamitate_jax.data.video_io import read_video
+
+    _, d = ref_pipe
+    rig = StereoRig.paper_default()
+    small = Intrinsics(80.0, 80.0, 40.0, 22.5, 80, 45)
+    rig = rig.replace(cam1=small, cam2=small)
+    rig.save(tmp_path / "rig.json")
+    rng = np.random.default_rng(3)
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / name), rng.integers(0, 256, (45, 80, 3), dtype=np.uint8))
+    out = tmp_path / "video.mp4"
+    argv = ["generate", "--cam1", str(tmp_path / "a.png"), "--cam2", str(tmp_path / "b.png"), "--rig", str(tmp_path / "rig.json"),
+            "--checkpoint", d, "--out", str(out), "--size", "32x16", "--steps", "2"]
+    assert main(argv) == 0
+    frames, _ = read_video(out)
+    assert frames.shape == (25, 16, 32, 3)  # the paper packing: 13 camera-1 + 12 camera-2 frames
+    rig_m = StereoRig.load(tmp_path / "video.rig.json")
+    np.testing.assert_allclose(np.asarray(rig_m.cam1.K), np.asarray(small.crop_resize(32, 16).K), atol=1e-5)
+    # bad input: image size not the rig's -> one clear error, exit code 2
+    cv2.imwrite(str(tmp_path / "c.png"), rng.integers(0, 256, (40, 80, 3), dtype=np.uint8))
+    argv[2] = str(tmp_path / "c.png")
+    assert main(argv) == 2
