@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(fn=_cmd_generate)
 
+    sub.add_parser("train-video", add_help=False,
+                   help="fine-tune / train the stereo video model (dreamitate train-video --help for its flags)")
+
     r = sub.add_parser("rig", help="inspect / validate a rig.json, or write the paper's default rig")
     rs = r.add_subparsers(dest="action", required=True)
     rv = rs.add_parser("show", help="validate a rig file and print its geometry")
@@ -78,6 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train-video":  # its own parser (many flags): dreamitate_jax.video.train_cli
+        from .video.train_cli import main as train_main
+
+        try:
+            return int(train_main(argv[1:]) or 0)
+        except ValueError as e:
+            print(f"dreamitate train-video: error: {e}", file=sys.stderr)
+            return 2
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args) or 0)

@@ -1,0 +1,355 @@
+"""Fine-tune (or train from scratch) the stereo video model on demonstration episodes.
+
+``dreamitate train-video`` calls :func:`main`. One run lives in ``--out``::
+
+    out/config.json           both configs (pipeline + training), written at start
+    out/checkpoints/<step>/   orbax checkpoints (TrainState + loader step + configs), keep-last-k
+    out/tb/events.out.tfevents.*   TensorBoard scalars: loss, grad_norm, lr, clips_per_s
+    out/samples/step_<s>.mp4 / .png   generated stereo videos (mp4) and PNG strips
+
+Starting again with the same ``--out`` resumes from the latest committed checkpoint
+(the state, the PRNG stream and the data order continue exactly). Presets: the paper's
+Appendix A per task (768x448, lr 1e-5, batch 4, 16384 / 17408 steps, fps 5-6, motion bucket
+200) for ``--config svd``; ``small`` (192x112, trained from scratch with its small image
+encoder) and ``tiny`` (tests) configs share the code path.
+
+Examples::
+
+    dreamitate train-video --task push_shape --config svd --init SVD_XT_DIR \\
+        --data data/push_shape --out runs/push_svd --trainable attention
+    dreamitate train-video --task push_shape --config small --data data/push_shape \\
+        --out runs/push_small --steps 20000 --batch-size 8 --lr 1e-4
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+CONFIGS = ("tiny", "small", "svd")
+DEFAULT_SIZE = {"tiny": (8, 8), "small": (192, 112), "svd": (768, 448)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dreamitate train-video", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, help="rotation | scooping | sweeping | push_shape (paper presets)")
+    p.add_argument("--config", choices=CONFIGS, default="svd", help="model size (default svd)")
+    p.add_argument("--init", default=None, help="diffusers SVD folder (unet/, vae/, image_encoder/) to fine-tune")
+    p.add_argument("--random-init", action="store_true", help="allow --config svd without --init (benchmarks)")
+    p.add_argument("--data", required=True, help="folder of episodes (dreamitate episode format)")
+    p.add_argument("--split", default="train", help="use episodes whose meta extra.split is this (or unset); 'all' for every episode")
+    p.add_argument("--out", required=True, help="run folder (created; resumed if it has checkpoints)")
+    p.add_argument("--steps", type=int, default=None, help="total training steps (default: the task's paper preset)")
+    p.add_argument("--trainable", choices=("attention", "transformer", "temporal", "all"), default=None,
+                   help="trained UNet subset (default: attention for svd, all for small/tiny)")
+    p.add_argument("--train-embedder", choices=("auto", "yes", "no"), default="auto",
+                   help="train the image embedder (auto: yes for small/tiny, no for svd's CLIP)")
+    p.add_argument("--batch-size", type=int, default=None, help="global batch (paper: 4)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (paper: 1e-5)")
+    p.add_argument("--warmup-steps", type=int, default=0)
+    p.add_argument("--schedule", choices=("constant", "cosine"), default="constant")
+    p.add_argument("--optimizer", choices=("adam", "adamw"), default="adam")
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--grad-clip", type=float, default=1.0, help="global-norm clip; <= 0 disables")
+    p.add_argument("--ema-decay", type=float, default=None)
+    p.add_argument("--remat", default=None, help="none | blocks | a jax.checkpoint_policies name (default: blocks for svd)")
+    p.add_argument("--compute-dtype", default=None, help="UNet compute dtype, e.g. bfloat16 (default: bfloat16 on GPU for svd)")
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--keep", type=int, default=3, help="checkpoints kept")
+    p.add_argument("--sample-every", type=int, default=2000, help="write sample videos every K steps (0: never)")
+    p.add_argument("--sample-steps", type=int, default=30, help="Euler steps of the sample videos")
+    p.add_argument("--num-samples", type=int, default=2, help="clips of the first batch used as sample scenes")
+    p.add_argument("--fsdp", type=int, default=1, help="shard params / optimizer state over this many devices")
+    p.add_argument("--workers", type=int, default=2, help="clip-decoding threads")
+    p.add_argument("--prefetch", type=int, default=2)
+    p.add_argument("--cache-dir", default=None, help="cache packed clips as .npz here")
+    p.add_argument("--compilation-cache", default=None, help="JAX persistent compilation cache folder")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--sync-checkpoints", action="store_true", help="write checkpoints synchronously")
+    p.add_argument("--debug-step-sleep", type=float, default=0.0, help=argparse.SUPPRESS)
+    return p
+
+
+# ----------------------------------------------------------------------------- model configs
+
+
+def model_config(name: str, width: int, height: int):
+    """PipelineConfig of ``tiny`` / ``small`` / ``svd`` (svd: SVD-XT, 25 frames, CLIP ViT-H/14)."""
+    from dreamitate_jax.video import embedder as E, pipeline as P, vae as V
+    from dreamitate_jax.video.unet import DOWN_CROSS, UP_CROSS, UNetConfig
+
+    if name == "svd":
+        return P.PipelineConfig.svd_xt()
+    if name == "small":
+        return P.PipelineConfig(
+            UNetConfig.small(num_frames=25),
+            V.VAEConfig.small(),
+            E.SmallImageEncoderConfig(channels=(32, 64, 128), context_dim=256, grid=2, image_size=64),
+        )
+    if name == "tiny":
+        ucfg = UNetConfig.tiny(
+            down_block_types=(DOWN_CROSS,), up_block_types=(UP_CROSS,), block_out_channels=(32,),
+            layers_per_block=(1,), transformer_layers_per_block=(1,), num_attention_heads=(2,),
+            cross_attention_dim=8, num_frames=25,
+        )
+        vcfg = V.VAEConfig(block_out_channels=(8,), layers_per_block=1, latent_channels=4, norm_num_groups=8)
+        ecfg = E.SmallImageEncoderConfig(channels=(8,), context_dim=8, image_size=8, groups=8)
+        return P.PipelineConfig(ucfg, vcfg, ecfg)
+    raise ValueError(f"--config: unknown {name!r}, expected one of {CONFIGS}")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _select_episodes(root: str, split: str):
+    from dreamitate_jax.data import episode as ep
+
+    if not os.path.isdir(root):
+        raise ValueError(f"--data: {root} is not a folder")
+    listing = ep.list_episodes(root)
+    eps = []
+    for p in listing.complete:
+        if split == "all":
+            eps.append(p)
+            continue
+        info = ep.open_episode(p)
+        s = None if info.meta is None else info.meta.extra.get("split")
+        if s is None or s == split:
+            eps.append(p)
+    if not eps:
+        raise ValueError(
+            f"--data: no complete episodes with split {split!r} in {root} "
+            f"({len(listing.complete)} complete, {len(listing.incomplete)} incomplete)"
+        )
+    return eps, listing
+
+
+def _strip(cond_images, video, split: int):
+    """PNG strip (uint8): row 1 = view-1 conditioning image + frames [0, split), row 2 = view 2's."""
+    import numpy as np
+
+    t, h, w, _ = video.shape
+    n = max(split, t - split)
+    rows = []
+    for v, frames in ((0, video[:split]), (1, video[split:])):
+        row = np.zeros((h, (n + 1) * w + 4, 3), np.uint8)
+        row[:, :w] = cond_images[v]
+        for i, f in enumerate(frames):
+            row[:, w + 4 + i * w: w + 4 + (i + 1) * w] = f
+        rows.append(row)
+    return np.concatenate([rows[0], np.zeros((4, rows[0].shape[1], 3), np.uint8), rows[1]], axis=0)
+
+
+def _write_png(path: Path, img) -> None:
+    import cv2
+
+    tmp = path.with_name("." + path.name + ".tmp.png")
+    if not cv2.imwrite(str(tmp), img[..., ::-1]):
+        raise ValueError(f"{path}: cannot write PNG")
+    os.replace(tmp, path)
+
+
+def write_samples(out_dir: Path, step: int, params, pcfg, cond_images, fps: float, key, num_steps: int,
+                  fps_id: int, motion_bucket_id: int) -> list[Path]:
+    """Generate one stereo video per conditioning pair (N, 2, H, W, 3) and write mp4 + PNG strip."""
+    import jax
+    import numpy as np
+
+    from dreamitate_jax.data.video_io import write_video
+    from dreamitate_jax.video import pipeline as P
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    videos = P.generate_jit(params, pcfg, cond_images[:, 0], cond_images[:, 1], key, num_steps=num_steps,
+                            fps_id=fps_id, motion_bucket_id=motion_bucket_id)
+    videos = np.asarray(jax.device_get(videos))  # (N, T, H, W, 3) uint8
+    paths = []
+    for i, vid in enumerate(videos):
+        mp4 = out_dir / f"step_{step:07d}_{i}.mp4"
+        write_video(mp4, vid, fps)
+        png = out_dir / f"step_{step:07d}_{i}.png"
+        _write_png(png, _strip(np.asarray(cond_images[i]), vid, pcfg.split))
+        paths += [mp4, png]
+    return paths
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name("." + path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.compilation_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.compilation_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+    from dreamitate_jax.video import sharding as S
+
+    S.maybe_initialize_distributed()
+
+    import jax
+    import numpy as np
+
+    from dreamitate_jax.data.clips import task_spec
+    from dreamitate_jax.data.loader import ClipLoader
+    from dreamitate_jax.video import checkpoint as C
+    from dreamitate_jax.video import pipeline as P
+    from dreamitate_jax.video import train as T
+
+    spec = task_spec(args.task)  # ValueError for an unknown task
+    if args.init is not None and args.config != "svd":
+        raise ValueError("--init: only --config svd loads diffusers SVD weights")
+    if args.config == "svd" and args.init is None and not args.random_init:
+        raise ValueError("--init: --config svd fine-tunes SVD weights; pass --init DIR (or --random-init)")
+    w0, h0 = DEFAULT_SIZE[args.config]
+    width, height = args.width or w0, args.height or h0
+    on_gpu = jax.default_backend() == "gpu"
+    trainable = args.trainable or ("attention" if args.config == "svd" else "all")
+    train_embedder = args.train_embedder == "yes" or (args.train_embedder == "auto" and args.config != "svd")
+    remat = args.remat or ("blocks" if args.config == "svd" else "none")
+    compute_dtype = args.compute_dtype or ("bfloat16" if (on_gpu and args.config == "svd") else None)
+    overrides = dict(
+        width=width, height=height, trainable=trainable, train_embedder=train_embedder, remat=remat,
+        compute_dtype=compute_dtype, warmup_steps=args.warmup_steps, schedule=args.schedule,
+        optimizer=args.optimizer, weight_decay=args.weight_decay,
+        grad_clip=args.grad_clip if args.grad_clip > 0 else None, ema_decay=args.ema_decay, seed=args.seed,
+        log_every=args.log_every, checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep,
+        sample_every=max(args.sample_every, 1),
+    )
+    for k in ("steps", "batch_size", "lr"):
+        if getattr(args, k) is not None:
+            overrides[k] = getattr(args, k)
+    tcfg = T.TrainConfig.paper(args.task, **overrides)
+
+    # model (+ params unless a checkpoint will replace them)
+    out = Path(args.out)
+    ckpt_dir = out / "checkpoints"
+    params = None
+    if args.init is not None:
+        if not os.path.isdir(args.init):
+            raise ValueError(f"--init: {args.init} is not a folder")
+        pcfg, params = P.load_pipeline(args.init)
+    else:
+        pcfg = model_config(args.config, width, height)
+    f = pcfg.vae.downsample_factor
+    if width % f or height % f:
+        raise ValueError(f"--width/--height: {width}x{height} must be divisible by the VAE factor {f}")
+
+    episodes, listing = _select_episodes(args.data, args.split)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_json = T.config_json(pcfg, tcfg)
+    is_main = jax.process_index() == 0
+
+    mesh = S.make_mesh(fsdp=args.fsdp)
+    if tcfg.batch_size % mesh.devices.size:
+        raise ValueError(f"--batch-size: {tcfg.batch_size} does not divide over {mesh.devices.size} devices")
+    ckpt = C.Checkpointer(ckpt_dir, every=tcfg.checkpoint_every, keep=tcfg.keep_checkpoints,
+                          async_save=not args.sync_checkpoints)
+    loader_step = 0
+    latest = ckpt.latest_step()
+    if latest is not None:
+        abstract = T.abstract_train_state(pcfg, tcfg)
+        shardings = S.tree_shardings(abstract, mesh)
+        target = jax.tree_util.tree_map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                        abstract, shardings)
+        state, meta = ckpt.restore(target, latest, check_config=cfg_json)
+        loader_step = int(meta["loader_step"])
+        del params
+        print(f"resumed from {ckpt_dir / str(latest)} (step {latest}, loader step {loader_step})", flush=True)
+    else:
+        if params is None:
+            params = P.init_pipeline_params(pcfg, jax.random.PRNGKey(args.seed))
+        state = T.init_train_state(params, tcfg, jax.random.PRNGKey(args.seed))
+        del params
+        state = S.shard_tree(state, mesh)
+    start = int(jax.device_get(state.step))
+    if is_main:
+        _atomic_text(out / "config.json", cfg_json)
+        n_tr, n_fr = T.count_leaves(state.params), T.count_leaves(state.frozen)
+        print(f"train-video: task={tcfg.task} config={args.config} {width}x{height} batch={tcfg.batch_size} "
+              f"lr={tcfg.lr} steps={tcfg.steps} trainable={trainable} ({n_tr:,} trainable / {n_fr:,} frozen params) "
+              f"episodes={len(episodes)} devices={mesh.devices.size} (fsdp {args.fsdp})", flush=True)
+    if start >= tcfg.steps:
+        print(f"nothing to do: step {start} >= --steps {tcfg.steps}", flush=True)
+        ckpt.close()
+        return 0
+
+    step_fn = T.make_train_step(
+        pcfg, tcfg, out_shardings=(S.tree_shardings(state, mesh), S.replicated(mesh)),
+    )
+    writer = T.EventWriter(out / "tb") if is_main else None
+    loader = ClipLoader(
+        episodes, width=width, height=height, batch_size=tcfg.batch_size, seed=args.seed, spec=spec,
+        start_step=loader_step, max_steps=loader_step + (tcfg.steps - start), prefetch=args.prefetch,
+        workers=args.workers, cache_dir=args.cache_dir,
+    )
+    bar = None
+    if is_main and not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=tcfg.steps, initial=start, desc="train-video", dynamic_ncols=True)
+    sample_cond = None
+    if args.sample_every > 0 and is_main:
+        # fixed sample scenes: the conditioning pairs of global batch 0 (the same after a resume)
+        sample_cond = np.asarray(loader.make_batch(0).arrays["cond_images"][: max(args.num_samples, 1)])
+    step = start
+    t_last, clips_since = time.time(), 0
+    try:
+        for batch in loader:
+            arrays = batch.arrays
+            gb = S.shard_batch(S.model_batch(arrays), mesh)
+            state, metrics = step_fn(state, gb, T.step_key(state))
+            step += 1
+            clips_since += tcfg.batch_size
+            if bar is not None:
+                bar.update(1)
+            if step % tcfg.log_every == 0 or step == tcfg.steps:
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                now = time.time()
+                m["clips_per_s"] = clips_since / max(now - t_last, 1e-9)
+                t_last, clips_since = now, 0
+                if is_main:
+                    line = " ".join(f"{k}={v:.4g}" for k, v in m.items())
+                    (bar.write if bar is not None else print)(f"step {step} {line}")
+                    writer.scalars(step, m)
+                    writer.flush()
+            if step % tcfg.checkpoint_every == 0 or step == tcfg.steps:
+                ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
+            if args.sample_every > 0 and step % args.sample_every == 0 and is_main:
+                key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), step)
+                paths = write_samples(out / "samples", step, T.full_params(state, ema=tcfg.ema_decay is not None),
+                                      pcfg, sample_cond, spec.fps, key, args.sample_steps, tcfg.fps_id,
+                                      tcfg.motion_bucket_id)
+                (bar.write if bar is not None else print)(f"step {step} samples: {paths[0]} ...")
+            if args.debug_step_sleep > 0:
+                time.sleep(args.debug_step_sleep)
+    finally:
+        loader.close()
+        ckpt.close()
+        saved = ckpt.all_steps()
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+    if is_main:
+        print(f"done: step {step}, checkpoints {saved} in {out / 'checkpoints'}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""The trainable masks against diffusers' module classes, the optimizer / schedule against
+analytic values and a hand-written Adam, configs, and the TensorBoard event writer.
+
+(The train step itself is compared with diffusers + PyTorch in ``test_sharding.py``, whose one
+subprocess also runs the data-parallel and FSDP steps on the same inputs.)"""
+
+from __future__ import annotations
+
+import importlib.util
+import struct
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamitate_jax.video import train as T, weights
+from dreamitate_jax.video.unet import UNetConfig, param_shapes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("train_video_script", ROOT / "experiments" / "train_video.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _flat_paths(tree):
+    return {tuple(str(getattr(k, "key", k)) for k in p): v for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _diffusers_module_prefixes(model, classes):
+    """Flax path prefixes of every diffusers module that is an instance of ``classes``."""
+    out = set()
+    for name, m in model.named_modules():
+        if name and isinstance(m, classes):
+            out.add(weights.torch_key_to_flax_path(name))
+    return out
+
+
+def _under(path, prefixes):
+    return any(path[: len(p)] == p for p in prefixes)
+
+
+# --------------------------------------------------------------------------- masks
+
+
+@pytest.mark.parametrize("ucfg", [UNetConfig.tiny(), UNetConfig.tiny(layers_per_block=(2, 1), transformer_layers_per_block=(1, 2))],
+                         ids=["tiny", "tiny-deeper"])
+def test_masks_match_diffusers_module_classes(ucfg):
+    torch = pytest.importorskip("torch")
+    diffusers = pytest.importorskip("diffusers")
+    from diffusers.models.attention import TemporalBasicTransformerBlock
+    from diffusers.models.attention_processor import Attention
+    from diffusers.models.resnet import AlphaBlender, TemporalResnetBlock
+    from diffusers.models.transformers.transformer_temporal import TransformerSpatioTemporalModel
+
+    torch.manual_seed(0)
+    model = diffusers.UNetSpatioTemporalConditionModel(**ucfg.to_diffusers_config())
+    params = param_shapes(ucfg)
+    flat = _flat_paths(params)
+    n_torch = sum(p.numel() for p in model.parameters())
+    assert T.count_leaves(params) == n_torch
+
+    def check(which, prefixes):
+        mask = _flat_paths(T.trainable_mask(params, which))
+        want = {p for p in flat if _under(p, prefixes)}
+        got = {p for p, m in mask.items() if m}
+        assert got == want, (which, sorted(got ^ want)[:5])
+        # and in scalars: the same count as the torch params of those modules
+        n = sum(p.numel() for name, p in model.named_parameters() if _under(weights.torch_key_to_flax_path(name), prefixes))
+        assert sum(int(np.prod(flat[p].shape)) for p in got) == n
+        return got
+
+    att = check("attention", _diffusers_module_prefixes(model, (Attention,)))
+    assert any("temporal_transformer_blocks_0" in p for p in att) and any("transformer_blocks_0" in p for p in att)
+    check("transformer", _diffusers_module_prefixes(model, (TransformerSpatioTemporalModel,)))
+    temporal = _diffusers_module_prefixes(model, (TemporalResnetBlock, TemporalBasicTransformerBlock, AlphaBlender))
+    temporal |= {weights.torch_key_to_flax_path(n) for n, _ in model.named_modules() if n.endswith("time_pos_embed")}
+    check("temporal", temporal)
+    assert all(_flat_paths(T.trainable_mask(params, "all")).values())
+    with pytest.raises(ValueError, match="which"):
+        T.trainable_mask(params, "lora")
+
+
+def test_split_merge_and_pipeline_mask():
+    params = {"unet": {"a": {"attentions_0": {"transformer_blocks_0": {"attn1": {"to_q": {"kernel": np.ones((2, 2))}}}}},
+                       "conv_in": {"kernel": np.zeros(3)}},
+              "vae": {"w": np.ones(4)}, "embedder": {"w": np.ones(5)}}
+    for train_emb in (False, True):
+        mask = T.pipeline_mask(params, "attention", train_emb)
+        tr, fr = T.split_params(params, mask)
+        assert T.count_leaves(tr) == 4 + 5 * train_emb and T.count_leaves(fr) == 3 + 4 + 5 * (not train_emb)
+        back = T.merge_params(tr, fr)
+        assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(params)
+    with pytest.raises(ValueError, match="missing 'vae'"):
+        T.pipeline_mask({"unet": params["unet"], "embedder": {}}, "all")
+    with pytest.raises(ValueError, match="both trees"):
+        T.merge_params(tr, tr)
+
+
+# --------------------------------------------------------------------------- optimizer
+
+
+def test_schedule_and_masked_optimizer_against_hand_adam():
+    cfg = T.TrainConfig(lr=2e-3, warmup_steps=4, schedule="cosine", steps=14, end_lr_factor=0.1, grad_clip=0.5)
+    sched = T.make_schedule(cfg)
+    for k in range(4):
+        assert float(sched(k)) == pytest.approx(2e-3 * k / 4, rel=1e-6)
+    for k in (4, 9, 14):  # cosine from lr to 0.1 lr over the 10 post-warmup steps
+        c = 0.5 * (1 + np.cos(np.pi * (k - 4) / 10))
+        assert float(sched(k)) == pytest.approx(2e-3 * (0.1 + 0.9 * c), rel=1e-5)
+
+    # multi_transform with a mask == Adam (by hand) on the True leaves, zero elsewhere
+    rng = np.random.default_rng(0)
+    params = {"a": jnp.asarray(rng.normal(size=(3,)), jnp.float32), "b": jnp.asarray(rng.normal(size=(2, 2)), jnp.float32)}
+    mask = {"a": True, "b": False}
+    cfg = T.TrainConfig(lr=1e-2, grad_clip=0.5, b1=0.9, b2=0.99, eps=1e-6)
+    tx = T.make_optimizer(cfg, mask)
+    st = tx.init(params)
+    m = v = np.zeros(3)
+    for t in range(1, 4):
+        g = {"a": jnp.asarray(rng.normal(size=(3,)) * 2, jnp.float32), "b": jnp.ones((2, 2))}
+        upd, st = tx.update(g, st, params)
+        ga = np.asarray(g["a"], np.float64)
+        ga = ga * min(1.0, 0.5 / np.linalg.norm(ga))  # clipping sees only the trainable leaves
+        m = 0.9 * m + 0.1 * ga
+        v = 0.99 * v + 0.01 * ga**2
+        ref = -1e-2 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.99**t)) + 1e-6)
+        np.testing.assert_allclose(np.asarray(upd["a"]), ref, rtol=1e-5, atol=1e-9)
+        np.testing.assert_array_equal(np.asarray(upd["b"]), 0.0)
+
+
+def test_train_config_presets_and_validation():
+    c = T.TrainConfig.paper("push-shape")
+    assert (c.width, c.height, c.lr, c.batch_size, c.steps, c.fps_id, c.motion_bucket_id) == (768, 448, 1e-5, 4, 17408, 6, 200)
+    s = T.TrainConfig.paper("scooping")
+    assert (s.steps, s.fps_id) == (16384, 5)
+    assert T.TrainConfig.from_json(c.to_json()) == c
+    with pytest.raises(ValueError, match="trainable"):
+        T.TrainConfig(trainable="lora")
+    with pytest.raises(ValueError, match="task"):
+        T.TrainConfig.paper("juggling")
+    with pytest.raises(ValueError, match="remat"):
+        T.TrainConfig(remat="everything")
+    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+        T.TrainConfig.from_json({"lr": 1e-4, "momentum": 0.9})
+
+
+# --------------------------------------------------------------------------- event files
+
+
+def test_event_writer_records(tmp_path):
+    # CRC-32C check value of the standard ("123456789" -> 0xE3069283), both implementations
+    assert T._crc32c(b"123456789") == 0xE3069283
+    with T.EventWriter(tmp_path) as w:
+        w.scalars(3, {"loss": 0.5, "lr": 1e-5}, wall_time=10.0)
+    data = Path(w.path).read_bytes()
+    recs, i = [], 0
+    while i < len(data):
+        (n,) = struct.unpack("<Q", data[i:i + 8])
+        assert struct.unpack("<I", data[i + 8:i + 12])[0] == T._masked_crc(data[i:i + 8])
+        payload = data[i + 12:i + 12 + n]
+        assert struct.unpack("<I", data[i + 12 + n:i + 16 + n])[0] == T._masked_crc(payload)
+        recs.append(payload)
+        i += 16 + n
+    assert len(recs) == 2 and b"brain.Event:2" in recs[0]
+    # decode the scalar event with the protobuf runtime (independent of our encoder)
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fd = descriptor_pb2.FileDescriptorProto(name="ev.proto", package="t")
+    v = fd.message_type.add(name="Value")
+    v.field.add(name="tag", number=1, type=9, label=1)
+    v.field.add(name="simple_value", number=2, type=2, label=1)
+    s = fd.message_type.add(name="Summary")
+    s.field.add(name="value", number=1, type=11, label=3, type_name=".t.Value")
+    e = fd.message_type.add(name="Event")
+    e.field.add(name="wall_time", number=1, type=1, label=1)
+    e.field.add(name="step", number=2, type=3, label=1)
+    e.field.add(name="file_version", number=3, type=9, label=1)
+    e.field.add(name="summary", number=5, type=11, label=1, type_name=".t.Summary")
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fd)
+    Event = message_factory.GetMessageClass(pool.FindMessageTypeByName("t.Event"))
+    ev = Event.FromString(recs[1])
+    assert ev.step == 3 and ev.wall_time == 10.0
+    vals = {x.tag: x.simple_value for x in ev.summary.value}
+    assert vals["loss"] == pytest.approx(0.5) and vals["lr"] == pytest.approx(1e-5)
+    assert Event.FromString(recs[0]).file_version == "brain.Event:2"
+
+
+# --------------------------------------------------------------------------- remat / dtype options trace
+
+
+@pytest.mark.parametrize("remat,dtype", [("blocks", None), ("dots_with_no_batch_dims_saveable", "bfloat16")])
+def test_remat_and_bf16_steps_trace(remat, dtype):
+    """The full config's options build a step of the right structure (abstractly: no compile)."""
+    pcfg = _script().model_config("tiny", 8, 8)
+    tcfg = T.TrainConfig(width=8, height=8, batch_size=1, trainable="attention", remat=remat, compute_dtype=dtype)
+    state = T.abstract_train_state(pcfg, tcfg)
+    batch = {
+        "frames": jax.ShapeDtypeStruct((1, 25, 8, 8, 3), jnp.uint8),
+        "cond_images": jax.ShapeDtypeStruct((1, 2, 8, 8, 3), jnp.uint8),
+        "view": jax.ShapeDtypeStruct((1, 25), jnp.int32),
+        "fps_id": jax.ShapeDtypeStruct((1,), jnp.int32),
+        "motion_bucket_id": jax.ShapeDtypeStruct((1,), jnp.int32),
+    }
+    step = T.make_train_step(pcfg, tcfg, jit=False)
+    new, m = jax.eval_shape(step, state, batch, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    assert jax.tree_util.tree_structure(new) == jax.tree_util.tree_structure(state)
+    assert all(a.dtype == jnp.float32 for a in jax.tree_util.tree_leaves(new.params))  # fp32 master params
+    assert set(m) == {"loss", "grad_norm", "lr", "param_norm"}
+    jaxpr = str(jax.make_jaxpr(step)(state, batch, jax.ShapeDtypeStruct((2,), jnp.uint32)))
+    assert ("remat" in jaxpr or "checkpoint" in jaxpr)
+    if dtype == "bfloat16":
+        assert "bf16" in jaxpr
