@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("train-video", add_help=False,
                    help="fine-tune / train the stereo video model (dreamitate train-video --help for its flags)")
 
+    sub.add_parser("collect", add_help=False,
+                   help="record simulated stereo demonstrations (dreamitate collect --help for its flags)")
+
     r = sub.add_parser("rig", help="inspect / validate a rig.json, or write the paper's default rig")
     rs = r.add_subparsers(dest="action", required=True)
     rv = rs.add_parser("show", help="validate a rig file and print its geometry")
@@ -80,15 +83,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_DELEGATED = {"train-video": ".video.train_cli", "collect": ".collect"}
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "train-video":  # its own parser (many flags): dreamitate_jax.video.train_cli
-        from .video.train_cli import main as train_main
+    if argv and argv[0] in _DELEGATED:  # commands with their own parsers
+        import importlib
 
+        mod = importlib.import_module(_DELEGATED[argv[0]], __package__)
         try:
-            return int(train_main(argv[1:]) or 0)
+            return int(mod.main(argv[1:]) or 0)
         except ValueError as e:
-            print(f"dreamitate train-video: error: {e}", file=sys.stderr)
+            print(f"dreamitate {argv[0]}: error: {e}", file=sys.stderr)
             return 2
     args = build_parser().parse_args(argv)
     try:

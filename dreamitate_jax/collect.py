@@ -1,0 +1,230 @@
+"""``dreamitate collect``: record simulated stereo demonstrations as episode folders.
+
+Each episode: the human-like demonstrator (:mod:`dreamitate_jax.sim.demonstrator`) runs on the
+scene of its seed; both rig cameras are rendered with MuJoCo at every frame and streamed into
+an :class:`dreamitate_jax.data.EpisodeWriter` (``cam1.mp4``, ``cam2.mp4``, ``rig.json``,
+``meta.json``, ``tool_poses.npz``; atomic: the folder appears only when complete).
+
+Layout: ``OUT/ep_000000``, ``OUT/ep_000001``, ...  Determinism and resuming: episode ``i``'s
+seed is a hash of ``(seed, i)`` (:func:`episode_seed`), so a resumed run writes exactly what
+an uninterrupted run would.  A demonstration that fails its task metric is retried with the
+next attempt's seed (``(seed, i, attempt)``, up to ``max_attempts``: the paper's data are
+successful demonstrations); if every attempt fails the last one that ran is kept with
+``success: false``.  Attempts are tried without rendering; only the chosen one is rendered
+(the physics does not depend on rendering; the rerun is checked to be identical).  On start, stale ``*.tmp-*`` folders of an interrupted run are removed and
+finished episodes are skipped.
+
+Parallelism: one process per core (``multiprocessing`` with the ``spawn`` start method --
+OSMesa / EGL contexts do not survive ``fork``), each with its own MuJoCo renderer.
+``MUJOCO_GL`` selects the backend (default ``osmesa``; ``egl`` on a GPU machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["PAPER_SIZES", "episode_seed", "episode_name", "collect", "collect_one", "parse_size", "main"]
+
+PAPER_SIZES = {"rotation": 371, "scooping": 368, "sweeping": 356, "push_shape": 727}  # Table 1
+FULL_SIZE = (1280, 720)
+
+
+def episode_seed(seed: int, index: int, attempt: int = 0) -> int:
+    """Deterministic 31-bit scene seed of episode ``index`` (attempt ``attempt``) of a run."""
+    words = [int(seed) & 0xFFFFFFFF, int(seed) >> 32, int(index), int(attempt)]
+    return int(np.random.SeedSequence(words).generate_state(1, np.uint32)[0] >> 1)
+
+
+def episode_name(index: int) -> str:
+    return f"ep_{int(index):06d}"
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"384x224"`` -> (384, 224)."""
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size: expected WIDTHxHEIGHT (e.g. 384x224), got {text!r}") from None
+    if w < 16 or h < 16 or w > FULL_SIZE[0] or h > FULL_SIZE[1] or w % 2 or h % 2:
+        raise ValueError(f"--size: {w}x{h} must be even and between 16x16 and {FULL_SIZE[0]}x{FULL_SIZE[1]}")
+    return w, h
+
+
+def _rig(size):
+    from dreamitate_jax.camera import StereoRig
+
+    rig = StereoRig.paper_default()
+    if tuple(size) != (rig.cam1.width, rig.cam1.height):
+        rig = rig.crop_resize(int(size[0]), int(size[1]))
+    return rig
+
+
+def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed: int = 0, fps: float = 30.0,
+                size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, hand: bool = True) -> dict:
+    """Record episode ``index`` into ``out/ep_<index>`` (skipped if it exists). Returns a summary
+    dict(index, path, success, attempts, seed, seconds, skipped)."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    from dreamitate_jax.data.episode import EpisodeWriter, make_tool_poses
+    from dreamitate_jax.sim import demonstrator as dm
+    from dreamitate_jax.sim import render
+
+    t0 = time.time()
+    path = Path(out) / episode_name(index)
+    if path.exists():
+        return dict(index=index, path=str(path), skipped=True, success=None, attempts=0, seed=None, seconds=0.0)
+    rig = _rig(size)
+    w, h = int(size[0]), int(size[1])
+    cfg = dm.DemoConfig(fps=float(fps), hand=hand)
+    # Find the first attempt whose demonstration succeeds without rendering (physics does not
+    # depend on rendering, so the rendered rerun is the same demonstration), then record it.
+    chosen, err = None, None
+    for attempt in range(max_attempts):
+        eseed = episode_seed(seed, index, attempt)
+        try:
+            probe = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg)
+        except RuntimeError as e:  # no feasible plan on this scene: next attempt
+            err = e
+            continue
+        chosen = (attempt, eseed)
+        if probe.success:
+            break
+    if chosen is None:
+        raise RuntimeError(f"{path}: no demonstration after {max_attempts} attempts ({err})")
+    attempt, eseed = chosen
+    with EpisodeWriter(path, rig, fps) as writer:
+        state = {}
+
+        def hook(m):
+            state["r"] = render.Renderer(m, w, h)
+
+        def on_frame(m, d, i):
+            r = state["r"]
+            writer.add(r.render(d, "cam1", depth=False, seg=False)["rgb"],
+                       r.render(d, "cam2", depth=False, seg=False)["rgb"])
+
+        try:
+            res = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg, on_frame=on_frame, model_hook=hook)
+        finally:
+            if "r" in state:
+                state["r"].close()
+        if res.success != probe.success or not np.array_equal(res.T_world_tool, probe.T_world_tool):
+            raise RuntimeError(f"{path}: the rendered rerun of seed {eseed} differs from its dry run")
+        tool = res.scene.arms[0].tool
+        poses = make_tool_poses([tool], res.T_world_tool, rig)
+        extra = dict(split=split, index=int(index), attempt=attempt, run_seed=int(seed),
+                     demonstrator="human-like v1 (free-floating tool, hand)" if hand else "free-floating tool",
+                     tool=tool, tool_visible_from_frame=1,
+                     metrics={k: v for k, v in res.metrics.items() if k != "choices"},
+                     choices=res.metrics.get("choices"))
+        writer.commit(task=task, objects=list(res.objects), seed=eseed, success=res.success,
+                      tool_poses=poses, extra=json.loads(json.dumps(extra, default=float)))
+    return dict(index=index, path=str(path), skipped=False, success=res.success, attempts=attempt + 1,
+                seed=eseed, seconds=time.time() - t0)
+
+
+def _worker(args):
+    return collect_one(**args)
+
+
+def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: int = 0, workers: int | None = None,
+            fps: float = 30.0, size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, progress: bool = True,
+            hand: bool = True) -> list[dict]:
+    """Record episodes ``0 .. episodes - 1`` of ``task`` / ``split`` into ``out`` (see the module
+    docstring). ``workers``: processes (default: the cores; 0 or 1 runs in this process).
+    Returns the per-episode summaries (sorted by index)."""
+    from dreamitate_jax.data.episode import remove_stale_tmp
+    from dreamitate_jax.sim import demonstrator as dm
+
+    task = task.replace("-", "_")
+    if task not in PAPER_SIZES:
+        raise ValueError(f"--task: unknown task {task!r}; expected one of {sorted(PAPER_SIZES)}")
+    if task not in dm.DEMO_TASKS:
+        raise ValueError(f"--task: no demonstrator for {task!r} yet (available: {', '.join(dm.DEMO_TASKS)})")
+    if split not in ("train", "test"):
+        raise ValueError(f"--split: expected train or test, got {split!r}")
+    if int(episodes) < 1:
+        raise ValueError(f"--episodes: must be >= 1, got {episodes}")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"--fps: must be positive, got {fps}")
+    size = parse_size(f"{size[0]}x{size[1]}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    remove_stale_tmp(out)
+    todo = [i for i in range(int(episodes)) if not (out / episode_name(i)).exists()]
+    done = [dict(index=i, path=str(out / episode_name(i)), skipped=True, success=None, attempts=0, seed=None,
+                 seconds=0.0) for i in range(int(episodes)) if i not in set(todo)]
+    jobs = [dict(task=task, split=split, index=i, out=str(out), seed=seed, fps=fps, size=size,
+                 max_attempts=max_attempts, hand=hand) for i in todo]
+    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    n_workers = max(1, min(n_workers, len(jobs))) if jobs else 1
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(episodes), initial=len(done), desc=f"collect {task}/{split}", unit="ep")
+    results = list(done)
+    try:
+        if n_workers <= 1:
+            for j in jobs:
+                results.append(collect_one(**j))
+                if bar is not None:
+                    bar.update(1)
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(n_workers, maxtasksperchild=16) as pool:
+                for r in pool.imap_unordered(_worker, jobs):
+                    results.append(r)
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return sorted(results, key=lambda r: r["index"])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dreamitate collect", description="Record simulated stereo demonstrations.")
+    p.add_argument("--task", required=True, help="push_shape | sweeping (rotation, scooping: not yet)")
+    p.add_argument("--split", default="train", choices=("train", "test"))
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--episodes", type=int, help="number of episodes")
+    g.add_argument("--paper-size", action="store_true",
+                   help="the paper's dataset size of the task (rotation 371, scooping 368, sweeping 356, push-shape 727)")
+    p.add_argument("--out", required=True, help="output folder (episodes ep_000000, ...)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--size", default="1280x720", help="frame size WxH (default 1280x720; e.g. 384x224 for quick runs)")
+    p.add_argument("--max-attempts", type=int, default=10)
+    p.add_argument("--no-hand", action="store_true", help="render without the hand and forearm")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    task = a.task.replace("-", "_")
+    try:
+        size = parse_size(a.size)
+        if task not in PAPER_SIZES:
+            raise ValueError(f"--task: unknown task {a.task!r}; expected one of {sorted(PAPER_SIZES)}")
+        n = PAPER_SIZES[task] if a.paper_size else a.episodes
+        res = collect(task, a.split, n, a.out, seed=a.seed, workers=a.workers, fps=a.fps, size=size,
+                      max_attempts=a.max_attempts, progress=not a.no_progress, hand=not a.no_hand)
+    except ValueError as e:
+        print(f"dreamitate collect: error: {e}", file=sys.stderr)
+        return 2
+    new = [r for r in res if not r["skipped"]]
+    ok = sum(1 for r in new if r["success"])
+    print(f"{len(res)} episodes in {a.out}: {len(new)} new ({ok} successful), {len(res) - len(new)} already there")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

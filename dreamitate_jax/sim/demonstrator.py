@@ -1,0 +1,693 @@
+"""Human-like demonstrators: a free-floating tool (no robot arm) moved the way a person moves it.
+
+A demonstration scene is the task's scene (:mod:`dreamitate_jax.sim.tasks`) with the arm and
+its actuators removed and two mocap bodies added: ``demo_tool`` (the task's tool, the same
+visual and collision primitives as on the robot, pushing the objects physically: a mocap body
+is kinematic and infinitely heavy) and ``hand`` (:mod:`dreamitate_jax.sim.hand`, visual only).
+C MuJoCo steps the physics at the scene's timestep; at every step the mocap poses are set
+from the demonstrator's plan, so the objects respond to the tool as they would to a person's.
+
+How it moves like a person:
+
+* motion is a queue of **minimum-jerk** segments (``10 t^3 - 15 t^4 + 6 t^5``) between poses;
+* **varied speed**: each episode draws a speed factor, each segment a duration jitter, and the
+  plan is time-scaled to finish inside the clip the video model sees
+  (:attr:`dreamitate_jax.data.clips.ClipSpec.covered_s`: 2.0 s for push-shape, 2.4 s for
+  sweeping, counted from frame 0, which is the empty scene);
+* **tremor**: a sum of 6-11 Hz sinusoids (~0.4 mm, ~0.3 deg) on top of the plan;
+* **multi-modal choices**, drawn per episode: push-shape -- which face of the shape to push,
+  one or two pushes, which of the two pushes turns it; sweeping -- which particle, and which
+  way round an obstacle (a left or right detour);
+* **closed loop** like a person watching the scene: push-shape replans its next push from the
+  shape's actual pose after each push; sweeping steers the brush sideways to keep the particle
+  in front of its centre.
+
+Frame 0 (``t = 0``) shows the scene without tool or hand (both parked far above the cameras);
+the tool appears at its first pose at frame 1.
+
+Entry point: :func:`run_demonstration(task, seed, split, ...)`; ``on_frame(model, data, i)`` is
+called at every video frame time (``i / fps``), which is where :mod:`dreamitate_jax.collect`
+renders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import xml.etree.ElementTree as ET
+from typing import Callable, NamedTuple
+
+import mujoco
+import numpy as np
+
+from dreamitate_jax.camera import StereoRig
+from dreamitate_jax.data.clips import task_spec
+from dreamitate_jax.sim import hand as hand_mod
+from dreamitate_jax.sim import scenes, tools
+
+__all__ = ["DEMO_TASKS", "DemoConfig", "DemoResult", "scene_key", "demo_scene_xml", "min_jerk",
+           "run_demonstration", "PARK_POS", "push_faces", "PUSH_SUCCESS_IOU", "PUSH_SUCCESS_ROT_DEG"]
+
+DEMO_TASKS = ("push_shape", "sweeping")
+PARK_POS = np.array([0.0, 0.0, 5.0])  # tool / hand position while not in the scene (out of view)
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing at the table (as the tasks' experts)
+TOOL_BODY = "demo_tool"
+HAND_BODY = "hand"
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """fps: video frame rate; duration_s: recording length (None: the task's clip duration);
+    motion_s: the motion must be finished by then (None: the clip's covered time minus 0.1 s);
+    tremor_mm / tremor_deg: tremor amplitudes; hand: add the hand and forearm."""
+
+    fps: float = 30.0
+    duration_s: float | None = None
+    motion_s: float | None = None
+    tremor_mm: float = 0.4
+    tremor_deg: float = 0.3
+    hand: bool = True
+
+
+class DemoResult(NamedTuple):
+    T_world_tool: np.ndarray  # (T, 4, 4) tool pose at each video frame (frame 0: parked)
+    success: bool
+    metrics: dict  # task metric numbers (floats) + the demonstrator's choices
+    objects: tuple  # the scene's object ids
+    n_frames: int
+    fps: float
+    scene: scenes.Scene
+
+
+def scene_key(seed: int) -> np.ndarray:
+    """The raw PRNG key ``(2,) uint32`` for ``seed`` (= ``jax.random.PRNGKey(seed)``'s data)."""
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"seed: must be non-negative, got {seed}")
+    return np.array([(seed >> 32) & 0xFFFFFFFF, seed & 0xFFFFFFFF], np.uint32)
+
+
+def min_jerk(tau):
+    """Minimum-jerk position profile ``s(tau)`` on [0, 1] (clipped outside)."""
+    t = np.clip(tau, 0.0, 1.0)
+    return t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+
+
+def _tool_R(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ TOOL_DOWN
+
+
+def _dir(a: float) -> np.ndarray:
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+# ---------------------------------------------------------------- scene
+
+
+def demo_scene_xml(scene: scenes.Scene, hand: bool = True) -> str:
+    """The task scene's MJCF without arms and actuators, plus the mocap tool (and hand)."""
+    root = ET.fromstring(scene.xml)
+    world = root.find("worldbody")
+    if world is None or len(scene.arms) != 1:
+        raise ValueError(f"scene {scene.task}: demonstrations support one-tool scenes, got {len(scene.arms)} arms")
+    for mnt in scene.arms:
+        for b in list(world):
+            if b.tag == "body" and b.get("name") == f"{mnt.prefix}base":
+                world.remove(b)
+    for act in root.findall("actuator"):
+        root.remove(act)
+    tool = scene.arms[0].tool
+    frag = (f'<root><body name="{TOOL_BODY}" mocap="true" pos="{PARK_POS[0]} {PARK_POS[1]} {PARK_POS[2]}">'
+            f'{tools.tool_body_xml(tool, "demo_")}</body>')
+    if hand:
+        frag += hand_mod.hand_body_xml(HAND_BODY)
+    frag += "</root>"
+    for el in ET.fromstring(frag):
+        world.append(el)
+    return ET.tostring(root, encoding="unicode")
+
+
+# ---------------------------------------------------------------- motion primitives
+
+
+@dataclasses.dataclass
+class _Seg:
+    """A motion segment of ``dur`` seconds: ``fn(s, data) -> (pos (3,), yaw)`` with ``s`` the
+    min-jerk progress in [0, 1] (or the raw time fraction when ``raw``)."""
+
+    dur: float
+    fn: Callable
+    raw: bool = False
+
+
+def _line(p0, y0, p1, y1):
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    dy = _wrap(y1 - y0)
+    return lambda s, d=None: (p0 + s * (p1 - p0), y0 + s * dy)
+
+
+class _Tremor:
+    def __init__(self, rng: np.random.Generator, mm: float, deg: float):
+        k = 3
+        self.f = rng.uniform(6.0, 11.0, (4, k))
+        self.ph = rng.uniform(0, 2 * np.pi, (4, k))
+        self.a = np.concatenate([np.full((3, k), mm * 1e-3 / math.sqrt(k)), np.full((1, k), math.radians(deg) / math.sqrt(k))])
+        self.a[2] *= 0.5  # less vertical tremor (the tool rests near the table)
+
+    def __call__(self, t):
+        v = np.sum(self.a * np.sin(2 * np.pi * self.f * t + self.ph), axis=1)
+        return v[:3], v[3]
+
+
+# ---------------------------------------------------------------- push-shape
+
+
+_PADDLE_HALF = 0.01  # pusher paddle half-thickness along its push direction (tool x)
+_PADDLE_HALF_W = 0.037  # usable half-width of the 80 mm paddle (tool y)
+_PUSH_Z = 0.18 + 0.002  # tool origin height with the paddle 2 mm above the table
+_PRE = 0.02  # pre-contact standoff behind the face (m)
+
+
+def _box_corners2d(boxes: np.ndarray) -> np.ndarray:
+    out = []
+    for cx, cy, L, W, a in boxes[boxes[:, 2] > 0]:
+        c, s = math.cos(a), math.sin(a)
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                u, v = sx * L / 2, sy * W / 2
+                out.append((cx + c * u - s * v, cy + s * u + c * v))
+    return np.array(out)
+
+
+def _convex_hull(pts: np.ndarray) -> np.ndarray:
+    """Vertices ``(H, 2)`` of the convex hull of ``pts (N, 2)``, counter-clockwise, collinear
+    points dropped (Andrew's monotone chain)."""
+    P = sorted(set(map(tuple, np.round(pts, 12))))
+    cross = lambda o, a, b: (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    lower, upper = [], []
+    for p in P:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-12:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(P):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-12:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def push_faces(boxes: np.ndarray) -> list:
+    """Faces of a push-shape footprint a flat paddle can push stably: the edges of the
+    footprint's convex hull (a flat paddle pressed against a shape settles on one), each
+    returned as (push angle alpha in the object frame, distance m of the edge from the
+    centroid).  An edge is usable when it is >= 15 mm long and the centroid projects onto it
+    with 4 mm to spare (a paddle centred on the centroid line then pushes without turning).
+    ``boxes`` (K, 5) are in the object frame, whose origin is the footprint centroid."""
+    pts = _box_corners2d(np.asarray(boxes, np.float64))
+    v = _convex_hull(pts)  # counter-clockwise
+    out = []
+    for k in range(len(v)):
+        p0, p1 = v[k], v[(k + 1) % len(v)]
+        e = p1 - p0
+        length = float(np.linalg.norm(e))
+        if length < 0.015:
+            continue
+        e = e / length
+        n = np.array([e[1], -e[0]])  # outward for a counter-clockwise hull
+        t = float(-p0 @ e)
+        if not 0.004 <= t <= length - 0.004:
+            continue
+        m = float(p0 @ n)
+        # the material the paddle (80 mm wide) actually touches: a hull edge may bridge a
+        # concavity (the open side of an L, the ends of an I's bars); within 4 mm of the edge
+        # counts (the shape turns that little to sit flush).  The paddle centre may sit off the
+        # centroid line by ``o`` as long as the touched material straddles the line.
+        sv = np.linspace(-0.1, 0.1, 201)
+        touch = np.zeros(len(sv), bool)
+        for depth in (0.001, 0.0025, 0.004):
+            touch |= _inside_boxes(boxes, m * n[None] + sv[:, None] * e[None] - depth * n[None])
+        best = None
+        for o in np.linspace(-0.03, 0.03, 61)[np.argsort(np.abs(np.linspace(-0.03, 0.03, 61)))]:
+            win = touch & (np.abs(sv - o) <= _PADDLE_HALF_W)
+            if win.any() and sv[win].min() <= -0.005 and sv[win].max() >= 0.005:
+                best = float(o)
+                break
+        if best is not None:
+            out.append((float(math.atan2(-n[1], -n[0])), m, best))
+    return out
+
+
+def _inside_boxes(boxes: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Points ``q (N, 2)`` (object frame) inside the union of ``boxes (K, 5)``."""
+    inside = np.zeros(len(q), bool)
+    for cx, cy, L, W, a in np.asarray(boxes)[np.asarray(boxes)[:, 2] > 0]:
+        c, s = math.cos(a), math.sin(a)
+        dx, dy = q[:, 0] - cx, q[:, 1] - cy
+        inside |= (np.abs(c * dx + s * dy) <= L / 2) & (np.abs(-s * dx + c * dy) <= W / 2)
+    return inside
+
+
+def _sinc(x):
+    return 1.0 if abs(x) < 1e-9 else math.sin(x) / x
+
+
+def _plan_pushes(cur, tgt, faces, sym: int, rng, max_pushes: int = 2):
+    """Candidate push plans from object pose ``cur (3,)`` to ``tgt (3,)``; returns a list of
+    (cost, [(alpha, m, S, dtheta), ...]) -- each push: face, arc length, turn during it."""
+    period = 2 * math.pi / sym
+    dth = float((tgt[2] - cur[2] + period / 2) % period - period / 2)
+    dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
+    plans = []
+    for a_face in faces:
+        th0 = cur[2] + a_face[0]
+        c = _sinc(dth / 2) * _dir(th0 + dth / 2)
+        # single arc push
+        S = float(np.linalg.norm(dp)) / _sinc(dth / 2)
+        ang_err = abs(_wrap(math.atan2(dp[1], dp[0]) - (th0 + dth / 2)))
+        if ang_err < math.radians(8 if max_pushes > 1 else 25) and S >= max(0.01, abs(dth) * 0.06):
+            plans.append((S + 0.5 * S * ang_err, [(a_face[0], a_face[1], S, dth, a_face[2])]))
+        if max_pushes < 2:
+            # a correcting push: straight along this face's direction, by the projection of the
+            # remaining offset (its sideways remainder costs 3x)
+            dA = _dir(cur[2] + dth / 2 + a_face[0])
+            S = float(dp @ dA)
+            lat = abs(float(dp[0] * dA[1] - dp[1] * dA[0]))
+            if S > 0.004:
+                plans.append((S + 3 * lat + 0.01, [(a_face[0], a_face[1], S, dth, a_face[2])]))
+            continue
+        for b_face in faces:
+            # (1) arc with A, then straight with B at the final yaw
+            dB = _dir(cur[2] + dth + b_face[0])
+            # (2) straight with B at the current yaw, then arc with A (which starts at that yaw)
+            dB2 = _dir(cur[2] + b_face[0])
+            for order, M in ((0, np.stack([c, dB], 1)), (1, np.stack([dB2, c], 1))):
+                if abs(np.linalg.det(M)) < 0.15:
+                    continue
+                S1, S2 = np.linalg.solve(M, dp)
+                S_arc, S_str = (S1, S2) if order == 0 else (S2, S1)
+                if S_arc < max(0.02, abs(dth) * 0.06) or S_str < 0.012:
+                    continue
+                arc = (a_face[0], a_face[1], float(S_arc), dth, a_face[2])
+                st = (b_face[0], b_face[1], float(S_str), 0.0, b_face[2])
+                plans.append((S_arc + S_str + 0.04, [arc, st] if order == 0 else [st, arc]))
+    return plans
+
+
+def _push_segments(obj_pose, push, v: float, jitter: Callable[[], float]):
+    """Segments of one push from object pose ``obj_pose (3,)``: go above the pre-contact pose,
+    descend, push (min-jerk along the arc), back off and lift."""
+    alpha, m, S, dth, o = push
+    th0 = obj_pose[2] + alpha
+    c0 = np.asarray(obj_pose[:2], float)
+    off = m + _PADDLE_HALF + 0.001
+
+    def centroid(sig):  # virtual centroid after arc length sig (arc with total turn dth over S)
+        if sig <= 0:
+            return c0 + sig * _dir(th0), th0
+        k = dth / S
+        h = th0 + k * sig
+        if abs(k) < 1e-9:
+            return c0 + sig * _dir(th0), th0
+        # integral of dir(th0 + k s) ds
+        return c0 + np.array([math.sin(h) - math.sin(th0), math.cos(th0) - math.cos(h)]) / k, h
+
+    def paddle(sig):
+        c, h = centroid(sig)
+        side = np.array([-math.sin(h), math.cos(h)])  # the paddle's long axis (lateral offset o)
+        return np.array([*(c - _dir(h) * off + o * side), _PUSH_Z]), h
+
+    p_pre, y_pre = paddle(-_PRE)
+    up = np.array([0, 0, 0.035])
+    segs = [
+        _Seg(0.12 * jitter(), _line(p_pre + up, y_pre, p_pre, y_pre)),
+        _Seg((S + _PRE) / v * jitter(), lambda s, d=None: paddle(-_PRE + s * (S + _PRE))),
+    ]
+    p_end, y_end = paddle(S)
+    p_back = p_end - np.array([*(_dir(y_end) * 0.012), 0.0])
+    segs.append(_Seg(0.12 * jitter(), _line(p_end, y_end, p_back + up, y_end)))
+    return segs, (p_pre + up, y_pre)
+
+
+class _PushShapeDemo:
+    def __init__(self, m, scene, rng, t_end):
+        self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
+        self.qadr = m.jnt_qposadr[m.joint("shape_free").id]
+        self.faces = push_faces(np.asarray(self.meta["boxes"]))
+        self.sym = int(self.meta["symmetry"])
+        self.v_pref = rng.uniform(0.09, 0.15)
+        self.n_pushes = 0
+        self.choices = []
+
+    def pose(self, d):
+        q = d.qpos[self.qadr:self.qadr + 7]
+        w, x, y, z = q[3:]
+        return np.array([q[0], q[1], math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+
+    def _choose(self, cur, max_pushes):
+        plans = _plan_pushes(cur, self.meta["target"], self.faces, self.sym, self.rng, max_pushes)
+        if not plans:
+            return None
+        costs = np.array([p[0] for p in plans])
+        w = np.exp(-(costs - costs.min()) / 0.015)
+        return plans[int(self.rng.choice(len(plans), p=w / w.sum()))][1]
+
+    @staticmethod
+    def _plan_time(pushes, v, transfer_first: bool):
+        """Seconds a plan takes at push speed ``v``: per push descend + push + lift (0.24 s +
+        length / v) and a transfer (<= ~0.36 s) before every push but the very first."""
+        n_tr = len(pushes) - (0 if transfer_first else 1)
+        return sum(0.24 + (p[2] + _PRE) / v for p in pushes) + 0.36 * n_tr
+
+    def _fit_speed(self, pushes, left, first):
+        """The preferred push speed, or faster to fit the time left (as a person hurries, up to
+        0.35 m/s); None if the plan cannot fit."""
+        length = sum(p[2] + _PRE for p in pushes)
+        fixed = self._plan_time(pushes, 1e9, not first)
+        if fixed + length / self.v_pref <= left:
+            return self.v_pref
+        if left - fixed <= 0 or length / (left - fixed) > 0.35:
+            return None
+        return length / (left - fixed)
+
+    def plan(self, d, t, first: bool):
+        """Segments of the next push from the current state (None: done)."""
+        cur = self.pose(d)
+        tgt = np.asarray(self.meta["target"])
+        period = 2 * math.pi / self.sym
+        rot_err = abs((cur[2] - tgt[2] + period / 2) % period - period / 2)
+        if not first and (np.linalg.norm(cur[:2] - tgt[:2]) < 0.003 and rot_err < math.radians(2.0) or self.n_pushes >= 4):
+            return None
+        left = self.t_end - t
+        pushes = self._choose(cur, 2 if first else 1)
+        if pushes is None and first:  # no two-push plan: start with the best correcting push
+            pushes = self._choose(cur, 1)
+        if pushes is None:
+            if first:
+                raise RuntimeError("push-shape demonstrator: no push plan reaches the target")
+            return None
+        v = self._fit_speed(pushes, left, first)
+        if v is None and first and len(pushes) > 1:  # too long: start with one correcting push
+            pushes = self._choose(cur, 1)
+            v = None if pushes is None else self._fit_speed(pushes, left, first)
+        if v is None:
+            if first:
+                raise RuntimeError("push-shape demonstrator: the plan cannot finish inside the clip")
+            return None
+        self.v_pref = v
+        push = pushes[0]  # a plan's later pushes are replanned from the state it leaves
+        segs, start = _push_segments(cur, push, v, lambda: 1.0)
+        self.n_pushes += 1
+        self.choices.append(dict(face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
+                                 turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes)))
+        return segs, start
+
+    def result(self, d, rig):
+        from dreamitate_jax.sim.tasks import push_shape as ps
+
+        pose = self.pose(d)
+        met = ps.metric(np.asarray(self.meta["boxes"], np.float32), pose.astype(np.float32),
+                        np.asarray(self.meta["target"], np.float32), self.sym, rig)
+        iou, rot = float(met["iou"]), float(met["rot_err_deg"])
+        ok = iou >= PUSH_SUCCESS_IOU and rot <= PUSH_SUCCESS_ROT_DEG
+        return ok, dict(iou=iou, rot_err_deg=rot, n_pushes=self.n_pushes,
+                        pos_err_m=float(np.linalg.norm(pose[:2] - np.asarray(self.meta["target"])[:2])),
+                        choices=self.choices), (self.meta["shape"],)
+
+
+PUSH_SUCCESS_IOU = 0.8  # a push-shape demonstration succeeds with IoU >= 0.8 and yaw error <= 10 deg
+PUSH_SUCCESS_ROT_DEG = 10.0
+
+
+# ---------------------------------------------------------------- sweeping
+
+_BRUSH_HALF_T = 0.02  # brush collision half-thickness along the sweep (tool y)
+_BRUSH_HALF_L = 0.06  # half-length across the sweep (tool x)
+_SWEEP_Z = 0.175 + 0.002
+_DISTRACTOR_R = 0.045  # bound on a distractor's footprint radius
+
+
+def _bezier(P0, W, G, n=200):
+    t = np.linspace(0, 1, n)[:, None]
+    if W is None:
+        pts = P0 + t * (G - P0)
+    else:
+        pts = (1 - t) ** 2 * P0 + 2 * (1 - t) * t * W + t ** 2 * G
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    return pts, np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def _clearance(pts, obstacles):
+    if len(obstacles) == 0:
+        return np.inf
+    return float(np.min(np.linalg.norm(pts[:, None] - obstacles[None], axis=-1)))
+
+
+def _speed_table(L: float, T: float, a_up: float = 0.35, a_down: float = 0.45):
+    """Progress ``sigma(tau)`` (tau in [0, 1] over ``T`` s) of a smooth ramp-cruise-ramp speed
+    profile covering ``L``: smoothstep ramps taking ``a_up`` / ``a_down`` of the time (a slow
+    stop, so a rolling particle stays against the brush)."""
+    tau = np.linspace(0, 1, 401)
+    ramp = lambda x: min_jerk(x)
+    v = np.minimum(ramp(tau / a_up), ramp((1 - tau) / a_down))
+    sig = np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * np.diff(tau))])
+    return tau, sig / sig[-1] * L
+
+
+class _SweepDemo:
+    def __init__(self, m, scene, rng, t_end):
+        self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
+        self.n = int(self.meta["n_particles"])
+        self.qadr = [m.jnt_qposadr[m.joint(f"particle{i}_free").id] for i in range(4)]
+        self.done = False
+        self.choices = {}
+        self.lat = 0.0
+        self.last_t = None
+
+    def particles(self, d):
+        return np.array([d.qpos[a:a + 2] for a in self.qadr[: self.n]])
+
+    def _routes(self, parts, target, obstacles):
+        out = []
+        for i, p in enumerate(parts):
+            d = target - p
+            L0 = float(np.linalg.norm(d))
+            u = d / max(L0, 1e-9)
+            perp = np.array([-u[1], u[0]])
+            cands = [(None, "straight")]
+            for side, sgn in (("left", 1.0), ("right", -1.0)):
+                for off in (0.25 * L0, 0.4 * L0):  # gentle detours: the particle must stay on the brush
+                    cands.append((p + d / 2 + sgn * off * perp, side))
+            for W, side in cands:
+                G = target - u * 0.012 if W is None else target - (target - W) / np.linalg.norm(target - W) * 0.012
+                pts, s = _bezier(p, W, G)
+                cl_part = _clearance(pts, obstacles) - _DISTRACTOR_R - 0.008
+                # the brush sweeps a corridor of its half-length either side of the path
+                cl_brush = _clearance(pts[:-20], obstacles) - _DISTRACTOR_R - _BRUSH_HALF_L
+                inb = np.all(np.abs(pts) < [0.3, 0.2])
+                if cl_part < 0.004 or not inb:
+                    continue
+                cost = s[-1] + 0.03 * max(0.0, -cl_brush) + (0.0 if W is None else 0.03)
+                out.append((cost, i, side, pts, s))
+        return out
+
+    def plan(self, d, t, first: bool):
+        if not first:
+            return None
+        parts = self.particles(d)
+        target = np.asarray(self.meta["target"], float)
+        obstacles = np.asarray(self.meta["distractors"], float).reshape(-1, 2)
+        routes = self._routes(parts, target, obstacles)
+        left = self.t_end - t - 0.16 - 0.14
+        routes = [r for r in routes if r[4][-1] / left <= 0.21]
+        if not routes:
+            raise RuntimeError("sweeping demonstrator: no particle can be swept to the target in time")
+        costs = np.array([r[0] for r in routes])
+        w = np.exp(-(costs - costs.min()) / 0.04)
+        _, i, side, pts, s = routes[int(self.rng.choice(len(routes), p=w / w.sum()))]
+        L = float(s[-1])
+        # slow, steady sweeps (a rolling bean launched by a fast brush leaves it): most of the
+        # time left, at a speed drawn per episode
+        T = min(left, max(L / 0.08, left * self.rng.uniform(0.75, 1.0)))
+        tau_tab, sig_tab = _speed_table(L, T)
+        heads = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
+        back = 0.008 + _BRUSH_HALF_T + 0.004
+        self.choices = dict(particle=int(i), route=side, length_m=round(L, 4))
+        self.path = (pts, s, heads)
+
+        def brush(sig, lat=0.0):
+            j = min(int(np.searchsorted(s, sig)), len(s) - 1)
+            h = heads[j]
+            c = pts[j] - _dir(h) * back + lat * np.array([-math.sin(h), math.cos(h)])
+            return np.array([c[0], c[1], _SWEEP_Z]), h + math.pi / 2
+
+        def sweep(tau, dd=None):
+            sig = float(np.interp(tau, tau_tab, sig_tab))
+            if dd is not None:  # steer sideways towards the particle (closed loop, smoothed)
+                p = dd.qpos[self.qadr[i]:self.qadr[i] + 2]
+                j = min(int(np.searchsorted(s, sig)), len(s) - 1)
+                h = heads[j]
+                e = float((p - pts[j]) @ np.array([-math.sin(h), math.cos(h)]))
+                dt = 0.0 if self.last_t is None else max(dd.time - self.last_t, 0.0)
+                self.last_t = dd.time
+                self.lat += (np.clip(e, -0.03, 0.03) - self.lat) * min(1.0, dt / 0.12)
+            return brush(sig, self.lat)
+
+        p0, y0 = brush(0.0)
+        pL, yL = brush(L)
+        up = np.array([0, 0, 0.035])
+        jit = lambda: float(self.rng.uniform(0.9, 1.1))
+        segs = [_Seg(0.16 * jit(), _line(p0 + up, y0, p0, y0)), _Seg(T, sweep, raw=True),
+                _Seg(0.14, lambda s_, dd=None: (lambda b: (b[0] + s_ * up, b[1]))(brush(L, self.lat)))]
+        return segs, (p0 + up, y0)
+
+    def result(self, d, rig):
+        from dreamitate_jax.sim.tasks import sweeping as sw
+
+        parts = np.array([d.qpos[a:a + 2] for a in self.qadr])
+        met = sw.metric(parts, np.asarray(self.meta["target"]), self.n)
+        return bool(met["success"]), dict(min_dist_m=float(met["min_dist"]), choices=self.choices), \
+            tuple(f"particle{i}" for i in range(self.n))
+
+
+_DEMOS = {"push_shape": _PushShapeDemo, "sweeping": _SweepDemo}
+
+
+# ---------------------------------------------------------------- runner
+
+
+def _make_scene(task: str, seed: int, split: str, rig: StereoRig | None):
+    from dreamitate_jax.sim.tasks import TASKS
+
+    if task not in TASKS:
+        raise ValueError(f"task: unknown task {task!r}; expected one of {sorted(TASKS)}")
+    if task not in DEMO_TASKS:
+        raise ValueError(f"task: no demonstrator for {task!r} yet (available: {', '.join(DEMO_TASKS)})")
+    return TASKS[task].make_scene(scene_key(seed), split, rig=rig)
+
+
+def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig | None = None,
+                      cfg: DemoConfig = DemoConfig(),
+                      on_frame: Callable[[mujoco.MjModel, mujoco.MjData, int], None] | None = None,
+                      model_hook: Callable[[mujoco.MjModel], None] | None = None) -> DemoResult:
+    """Simulate one human-like demonstration of ``task`` on the scene of ``seed`` / ``split``.
+
+    ``rig``: the cameras (default paper rig; pass ``StereoRig.paper_default().crop_resize(w, h)``
+    for small videos). ``model_hook(model)`` is called once on the compiled model (the
+    collector creates its renderer there); ``on_frame(model, data, i)`` at every frame."""
+    task = task.replace("-", "_")
+    spec = task_spec(task)
+    scene = _make_scene(task, seed, split, rig)
+    rig = scene.rig
+    m = mujoco.MjModel.from_xml_string(demo_scene_xml(scene, hand=cfg.hand))
+    # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
+    # light objects needs a converged solver, and C MuJoCo affords it
+    m.opt.iterations, m.opt.ls_iterations = 50, 20
+    if model_hook is not None:
+        model_hook(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    fps = float(cfg.fps)
+    duration = cfg.duration_s if cfg.duration_s is not None else spec.clip_duration_s
+    n_frames = int(round(duration * fps))
+    t_end = cfg.motion_s if cfg.motion_s is not None else spec.covered_s - 0.1
+    demo = _DEMOS[task](m, scene, rng, t_end)
+    tremor = _Tremor(rng, cfg.tremor_mm, cfg.tremor_deg)
+    tool_mocap = m.body_mocapid[m.body(TOOL_BODY).id]
+    hand_mocap = m.body_mocapid[m.body(HAND_BODY).id] if cfg.hand else -1
+    t_appear = 1.0 / fps
+
+    queue: list = []
+    seg_t0 = t_appear
+    cur_pose = None  # (pos, yaw) of the plan (without tremor)
+    finished = False
+    first = True
+
+    def pose_at(t):
+        nonlocal queue, seg_t0, cur_pose, finished, first
+        if t < t_appear - 1e-9:
+            return None
+        while True:
+            if not queue and not finished:
+                r = demo.plan(d, t, first)
+                if r is None:
+                    finished = True
+                else:
+                    segs, start = r
+                    if first:
+                        cur_pose = start
+                    elif np.linalg.norm(np.asarray(start[0]) - cur_pose[0]) > 1e-6:
+                        dist = float(np.linalg.norm(np.asarray(start[0]) - cur_pose[0]))
+                        segs = [_Seg(0.1 + dist / 0.45, _line(cur_pose[0], cur_pose[1], start[0], start[1]))] + segs
+                    first = False
+                    total = sum(sg.dur for sg in segs)
+                    if t + total > t_end and t_end > t:  # squeeze the plan into the motion budget
+                        k = max((t_end - t) / total, 0.7)
+                        segs = [dataclasses.replace(sg, dur=sg.dur * k) for sg in segs]
+                    queue = list(segs)
+                    seg_t0 = t
+            if not queue:
+                return cur_pose
+            seg = queue[0]
+            tau = (t - seg_t0) / seg.dur
+            if tau >= 1.0:
+                cur_pose = seg.fn(1.0, None) if not seg.raw else seg.fn(1.0, None)
+                seg_t0 += seg.dur
+                queue.pop(0)
+                continue
+            s = tau if seg.raw else float(min_jerk(tau))
+            cur_pose = seg.fn(s, d)
+            return cur_pose
+
+    def set_mocap(t):
+        pz = pose_at(t)
+        if pz is None:
+            d.mocap_pos[tool_mocap] = PARK_POS
+            d.mocap_quat[tool_mocap] = [1, 0, 0, 0]
+            if hand_mocap >= 0:
+                d.mocap_pos[hand_mocap] = PARK_POS + [0.3, 0, 0]
+            return np.eye(4), False
+        dp, dyaw = tremor(t)
+        T = np.eye(4)
+        T[:3, :3] = _tool_R(pz[1] + dyaw)
+        T[:3, 3] = np.asarray(pz[0]) + dp
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, T[:3, :3].reshape(-1))
+        d.mocap_pos[tool_mocap] = T[:3, 3]
+        d.mocap_quat[tool_mocap] = q
+        if hand_mocap >= 0:
+            H = hand_mod.hand_pose(T)
+            mujoco.mju_mat2Quat(q, H[:3, :3].reshape(-1))
+            d.mocap_pos[hand_mocap] = H[:3, 3]
+            d.mocap_quat[hand_mocap] = q
+        return T, True
+
+    dt = m.opt.timestep
+    poses = np.zeros((n_frames, 4, 4))
+    T_park = np.eye(4)
+    T_park[:3, 3] = PARK_POS
+    for i in range(n_frames):
+        t_frame = i / fps
+        while d.time < t_frame - 1e-9:
+            set_mocap(d.time + dt)
+            mujoco.mj_step(m, d)
+        T, visible = set_mocap(d.time)
+        mujoco.mj_forward(m, d)
+        poses[i] = T if visible else T_park
+        if on_frame is not None:
+            on_frame(m, d, i)
+    # let the scene come to rest (tool held still) before scoring, so a still-moving object
+    # is not scored where it happens to be at the last frame
+    t_stop = d.time + 0.5
+    queue.clear()
+    finished = True
+    while d.time < t_stop:
+        set_mocap(d.time + dt)
+        mujoco.mj_step(m, d)
+    success, metrics, objects = demo.result(d, rig)
+    return DemoResult(poses, bool(success), metrics, objects, n_frames, fps, scene)

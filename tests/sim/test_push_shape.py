@@ -1,0 +1,92 @@
+"""Push-shape: object sets, JAX silhouettes vs MuJoCo's renderer, metrics, and the scripted
+push succeeds where a perturbed one fails (C MuJoCo physics)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from dreamitate_jax.sim import execute as ex
+from dreamitate_jax.sim import render
+from dreamitate_jax.sim.tasks import push_shape as ps
+
+
+def test_object_sets():
+    assert len(ps.TRAIN_SHAPES) == 26 and "".join(ps.TRAIN_SHAPES) == "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+    assert len(ps.TEST_SHAPES) == 8 and not set(ps.TRAIN_SHAPES) & set(ps.TEST_SHAPES)
+    for split, pool in (("train", ps.TRAIN_SHAPES), ("test", ps.TEST_SHAPES)):
+        for i in range(3):
+            sc = ps.make_scene(jax.random.PRNGKey(i), split)
+            assert sc.meta["shape"] in pool
+    with pytest.raises(ValueError, match="split"):
+        ps.make_scene(jax.random.PRNGKey(0), "val")
+    with pytest.raises(ValueError, match="shape"):
+        ps.make_scene(jax.random.PRNGKey(0), "test", shape="A")
+    # symmetry orders from the footprints (H: 2-fold, hexagon: 6, square / cross: 4, F: none)
+    assert [ps.symmetry_order(s) for s in ("H", "hexagon", "square", "cross", "F")] == [2, 6, 4, 4, 1]
+
+
+@pytest.mark.parametrize("seed,split", [(3, "train"), (5, "test")])
+def test_silhouette_matches_rendered_segmentation(seed, split):
+    sc = ps.make_scene(jax.random.PRNGKey(seed), split)
+    m = sc.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    with render.Renderer(m) as r:
+        seg = r.render(d, "cam1", rgb=False, depth=False, seg=True)["seg"]
+    ids = [m.geom(f"shape_box{i}").id for i in range(ps.MAX_BOXES)]
+    full = np.isin(seg, ids).astype(np.float32)
+    ref = full.reshape(180, 4, 320, 4).mean((1, 3)) > 0.5
+    q = d.qpos[m.jnt_qposadr[m.joint("shape_free").id]:][:7]
+    pose = ps.object_pose(jnp.asarray(q, jnp.float32))
+    np.testing.assert_allclose(np.asarray(pose), sc.meta["start"][:2].tolist() + [sc.meta["start"][2]], atol=1e-4)
+    mask = np.asarray(ps.silhouette(sc.meta["boxes"], pose, sc.rig, 1, stride=4)) > 0.5
+    inter, union = (mask & ref).sum(), (mask | ref).sum()
+    assert ref.sum() > 100
+    assert inter / union > 0.93
+
+
+def test_metrics_analytic():
+    rig = ps.make_scene(jax.random.PRNGKey(0), "train").rig
+    b = ps.shape_boxes("F")
+    t = jnp.array([0.02, -0.01, 0.3])
+    m = ps.metric(b, t, t, 1, rig)
+    assert float(m["iou"]) == 1.0 and float(m["rot_err_deg"]) == 0.0
+    far = ps.metric(b, t + jnp.array([0.3, 0.0, math.radians(60)]), t, 1, rig)
+    assert float(far["iou"]) == 0.0
+    np.testing.assert_allclose(float(far["rot_err_deg"]), 60.0, atol=1e-3)
+    hexb = ps.shape_boxes("hexagon")
+    h = ps.metric(hexb, t.at[2].add(math.radians(60)), t, 6, rig)
+    assert float(h["rot_err_deg"]) < 1e-3 and float(h["iou"]) > 0.97
+    i4, r4 = ps.best_of(jnp.array([[0.2, 0.7, 0.5, 0.1]]), jnp.array([[5.0, 9.0, 1.0, 2.0]]))
+    assert abs(float(i4[0]) - 0.7) < 1e-6 and float(r4[0]) == 9.0
+
+
+def test_expert_push_succeeds_and_perturbed_fails():
+    sc = ps.make_scene(jax.random.PRNGKey(0), "test")
+    m = sc.compile()
+    h = ex.arm_handles(m, sc)
+    traj = ps.expert_trajectory(sc.meta)
+    adr = m.jnt_qposadr[m.joint("shape_free").id]
+
+    def score(tr):
+        d = ex.initial_data(m, h)
+        q, sols = ex.execute_c(m, d, h, tr[None])
+        assert bool(np.all(sols[0].reachable))
+        pose = ps.object_pose(jnp.asarray(q[-1][adr:adr + 7], jnp.float32))
+        return {k: float(v) for k, v in ps.metric(sc.meta["boxes"], pose, jnp.asarray(sc.meta["target"]),
+                                                   sc.meta["symmetry"], sc.rig).items()}
+
+    good = score(traj)
+    bad_traj = traj.copy()
+    n = np.array([-np.sin(sc.meta["start"][2]), np.cos(sc.meta["start"][2])])
+    bad_traj[:, :2, 3] += 0.15 * n  # the same push, 15 cm to the side: misses the shape
+    bad = score(bad_traj)
+    start = ps.metric(sc.meta["boxes"], jnp.asarray(sc.meta["start"]), jnp.asarray(sc.meta["target"]),
+                      sc.meta["symmetry"], sc.rig)
+    assert good["iou"] > 0.6 and good["rot_err_deg"] < 20
+    assert bad["iou"] < 0.35 and bad["iou"] < good["iou"] - 0.3
+    assert float(start["iou"]) < 0.35

@@ -1,0 +1,125 @@
+"""`dreamitate collect`: loadable episodes whose ground-truth poses project onto the rendered
+tool (checked against an OpenCV rasterisation of the tool's CAD mesh), and an interrupted run
+that leaves no loadable partial episode and resumes to the same episodes."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from dreamitate_jax import collect as col
+from dreamitate_jax.data import list_episodes, read_episode
+from dreamitate_jax.sim import tools
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _yellow_mask(rgb):
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)  # pusher (0.95, 0.85, 0.1): hue ~ 26 of 180
+    return (hsv[..., 0] >= 18) & (hsv[..., 0] <= 34) & (hsv[..., 1] >= 110) & (hsv[..., 2] >= 35)
+
+
+def _mesh_silhouette(mesh, T_cam_tool, intr):
+    """Rasterise the projected triangles of ``mesh`` (tool frame) with OpenCV."""
+    p = mesh.vertices @ T_cam_tool[:3, :3].T + T_cam_tool[:3, 3]
+    uv = np.stack([intr.fx * p[:, 0] / p[:, 2] + intr.cx, intr.fy * p[:, 1] / p[:, 2] + intr.cy], -1)
+    mask = np.zeros((intr.height, intr.width), np.uint8)
+    tri = np.round(uv[mesh.faces] * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+    cv2.fillPoly(mask, list(tri), 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
+
+
+def test_collect_writes_episodes_whose_poses_project_onto_the_tool(tmp_path):
+    out = tmp_path / "ps"
+    res = col.collect("push_shape", "train", 2, out, seed=3, workers=1, fps=10, size=(192, 112),
+                      progress=False, hand=False)
+    assert [r["index"] for r in res] == [0, 1] and not any(r["skipped"] for r in res)
+    listing = list_episodes(out)
+    assert [p.name for p in listing.complete] == ["ep_000000", "ep_000001"] and not listing.incomplete
+    mesh = trimesh.load(tools.tool_mesh_path("pusher"), force="mesh")
+    checked = 0
+    for r in res:
+        ep = read_episode(r["path"])
+        meta = ep.meta
+        assert meta.task == "push_shape" and meta.fps == 10 and meta.n_frames == 20
+        assert meta.seed == col.episode_seed(3, r["index"], meta.extra["attempt"]) == r["seed"]
+        assert meta.success == r["success"] and meta.objects[0] in "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+        assert ep.frames1.shape == (20, 112, 192, 3) and ep.rig.cam1.width == 192
+        poses = ep.tool_poses
+        assert poses.names == ("pusher",) and poses.T_world_tool.shape == (20, 1, 4, 4)
+        assert not _yellow_mask(ep.frames1[0]).any()  # frame 0: the empty scene
+        for view, frames in ((1, ep.frames1), (2, ep.frames2)):
+            intr = ep.rig.intrinsics(view)
+            T_cam_world = np.linalg.inv(np.asarray(ep.rig.T_world_cam(view), np.float64))
+            for i in range(1, 20, 3):
+                T = T_cam_world @ poses.T_world_tool[i, 0]
+                ref = _mesh_silhouette(mesh, T, intr)
+                got = _yellow_mask(frames[i])
+                if ref.sum() < 40:
+                    continue
+                iou = (ref & got).sum() / (ref | got).sum()
+                c_ref = np.argwhere(ref).mean(0)
+                c_got = np.argwhere(got).mean(0)
+                assert iou > 0.5, (r["index"], view, i, iou)
+                assert np.linalg.norm(c_ref - c_got) < 2.0, (r["index"], view, i, c_ref, c_got)
+                checked += 1
+    assert checked >= 20
+
+
+def _frames_equal(a, b):
+    ea, eb = read_episode(a), read_episode(b)
+    np.testing.assert_array_equal(ea.frames1, eb.frames1)
+    np.testing.assert_array_equal(ea.frames2, eb.frames2)
+    np.testing.assert_array_equal(ea.tool_poses.T_world_tool, eb.tool_poses.T_world_tool)
+    assert ea.meta.to_dict() == eb.meta.to_dict()
+
+
+def test_interrupted_collect_resumes_to_the_same_episodes(tmp_path):
+    out = tmp_path / "sw"
+    args = [sys.executable, "-m", "dreamitate_jax.collect", "--task", "sweeping", "--episodes", "3", "--out",
+            str(out), "--size", "96x56", "--fps", "10", "--workers", "1", "--no-progress", "--seed", "5"]
+    env = dict(os.environ, MUJOCO_GL="osmesa", JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(args, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        # kill it while episode 1 is being written (its temporary folder exists)
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "ep_000000").exists() and any(p.name.startswith("ep_000001.tmp-") for p in out.iterdir()):
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    listing = list_episodes(out)
+    assert [p.name for p in listing.complete] == ["ep_000000"]
+    assert any("tmp" in p.name for p, _ in listing.incomplete)  # the partial episode is never listed
+    for p in out.iterdir():  # and no folder but the finished one loads
+        if p.name != "ep_000000":
+            with pytest.raises(ValueError):
+                read_episode(p)
+    res = col.collect("sweeping", "train", 3, out, seed=5, workers=1, fps=10, size=(96, 56), progress=False)
+    assert [r["skipped"] for r in res] == [True, False, False]
+    assert sorted(p.name for p in out.iterdir()) == ["ep_000000", "ep_000001", "ep_000002"]  # stale tmp removed
+    ref = tmp_path / "ref"
+    col.collect("sweeping", "train", 2, ref, seed=5, workers=1, fps=10, size=(96, 56), progress=False)
+    for name in ("ep_000000", "ep_000001"):  # the killed run's episode and a resumed one
+        _frames_equal(out / name, ref / name)
+
+
+def test_cli_arguments():
+    assert col.parse_size("384x224") == (384, 224)
+    with pytest.raises(ValueError, match="--size"):
+        col.parse_size("384")
+    assert col.main(["--task", "push-shape", "--episodes", "1", "--out", "/nonexistent/x", "--size", "7x7"]) == 2
+    assert col.PAPER_SIZES == {"rotation": 371, "scooping": 368, "sweeping": 356, "push_shape": 727}
+    assert col.episode_seed(0, 1) != col.episode_seed(0, 2) and col.episode_seed(0, 1) == col.episode_seed(0, 1)
