@@ -1,0 +1,136 @@
+"""Benchmark: end-to-end stereo tool tracking of a 24-frame clip (48 images) at 768x448.
+
+The clip is rendered by MuJoCo (``experiments/tracking_accuracy.py``'s scene: the tool on a mocap
+body with a skin-coloured hand, shadows, distractors; ``--renderer mujoco``, needs an OpenGL
+backend: ``MUJOCO_GL=egl`` on a GPU host, ``osmesa`` on CPU) or by the independent numpy/cv2
+painter of the tests (``--renderer painter``); the empty scene is passed as the background so
+all 24 frames hold the tool. ``track_stereo_video`` runs once to compile, then ``--repeats``
+times; we report the best wall time of the whole call (host detection + device tracking + the
+transfer back), the detection time alone, and the accuracy of the same run (BOP errors of the
+fused poses against the ground truth).
+
+    python benchmarks/tracking.py                 # full size (GPU)
+    python benchmarks/tracking.py --small         # 4 frames at 384x224, tiny config (CPU)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from dreamitate_jax.camera import StereoRig  # noqa: E402
+from dreamitate_jax.tracking.detect import detect_video  # noqa: E402
+from dreamitate_jax.tracking.mesh import make_mesh  # noqa: E402
+from dreamitate_jax.tracking.metrics import rotation_error_deg, translation_error_mm  # noqa: E402
+from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
+from dreamitate_jax.tracking.track import TrackConfig, prepare_meshes, track_stereo_video  # noqa: E402
+
+
+def _painter_clip(rig, T_world):
+    sys.path.insert(0, str(ROOT / "tests" / "tracking"))
+    import painter
+
+    tool = painter.tool_mesh()
+    W, H = rig.cam1.width, rig.cam1.height
+    views = []
+    for v, (cam, Twc) in enumerate([(rig.cam1, rig.T_world_cam1), (rig.cam2, rig.T_world_cam2)]):
+        bg = painter.table_background(W, H, seed=v)
+        Tc = np.linalg.inv(np.asarray(Twc, np.float64))[None] @ T_world
+        k = (cam.fx, cam.fy, cam.cx, cam.cy)
+        views.append(np.stack([bg] + [painter.render_scene(T, tool, k, W, H, bg)[0] for T in Tc]))
+    return views[0], views[1], make_mesh(*tool, name="painter_tool")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--small", action="store_true", help="4 frames at 384x224 with a tiny config (CPU)")
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--tool", default="brush")
+    ap.add_argument("--renderer", default="mujoco", choices=["mujoco", "painter"])
+    ap.add_argument("--fusion", default="joint", choices=["joint", "midpoint"])
+    ap.add_argument("--hypotheses", type=int, default=1024)
+    ap.add_argument("--fine-size", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=None, help="write the numbers as JSON here")
+    args = ap.parse_args(argv)
+
+    import tracking_accuracy as TA  # the MuJoCo scene and the trajectory
+
+    W, H, n = (384, 224, 4) if args.small else (768, 448, args.frames)
+    rig = StereoRig.paper_default().crop_resize(768, 448)
+    if (W, H) != (768, 448):
+        rig = rig.replace(cam1=rig.cam1.resize(W, H), cam2=rig.cam2.resize(W, H))
+    if args.small:
+        rc = RefineConfig(coarse_size=24, fine_size=40, n_hypotheses=96, top_k=3, coarse_iters=4, fine_iters=8)
+        cfg = TrackConfig(refine=rc, coarse_faces=80, fine_faces=160, joint_iters=6, fusion=args.fusion)
+    else:
+        S = args.fine_size
+        rc = RefineConfig(n_hypotheses=args.hypotheses, fine_size=S, tile=S * S)  # one tile: no pixel loop on GPU
+        cfg = TrackConfig(refine=rc, fusion=args.fusion)
+    T_world = TA.trajectory(n, seed=7)
+    t0 = time.time()
+    if args.renderer == "mujoco":
+        from dreamitate_jax.sim.tools import tool_mesh as sim_tool_mesh
+
+        f1, f2 = TA.render_clip(args.tool, rig, T_world)
+        tm = sim_tool_mesh(args.tool)
+        mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name=args.tool)
+    else:
+        f1, f2, mesh = _painter_clip(rig, T_world)
+    t_render = time.time() - t0
+    bg1, bg2, f1, f2 = f1[0], f2[0], f1[1:], f2[1:]  # frame 0 = the empty scene, given as background
+    meshes = prepare_meshes(mesh, cfg)
+
+    def run():
+        return jax.block_until_ready(track_stereo_video(f1, f2, rig, mesh, config=cfg, background1=bg1,
+                                                        background2=bg2, meshes=meshes))
+
+    t0 = time.time()
+    res = run()
+    t_first = time.time() - t0
+    times = []
+    for _ in range(args.repeats):
+        t0 = time.time()
+        res = run()
+        times.append(time.time() - t0)
+    t0 = time.time()
+    detect_video(f1, bg1, None, cfg.detect), detect_video(f2, bg2, None, cfg.detect)
+    t_detect = time.time() - t0
+
+    T_gt = jnp.asarray(np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world, jnp.float32)
+    re = np.asarray(rotation_error_deg(res.T_cam1_tool, T_gt))
+    te = np.asarray(translation_error_mm(res.T_cam1_tool, T_gt))
+    re_m = np.asarray(rotation_error_deg(res.T_cam1_tool_midpoint, T_gt))
+    te_m = np.asarray(translation_error_mm(res.T_cam1_tool_midpoint, T_gt))
+    out = {
+        "device": str(jax.devices()[0]), "frames": n, "images": 2 * n, "size": [W, H], "renderer": args.renderer,
+        "tool": args.tool if args.renderer == "mujoco" else "painter_tool", "fusion": args.fusion,
+        "faces_coarse_fine": [meshes[0].num_faces, meshes[1].num_faces], "hypotheses": rc.n_hypotheses,
+        "fine_size": rc.fine_size, "render_s": t_render, "first_call_s": t_first,
+        "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
+        "valid": int(np.asarray(res.valid).sum()),
+        "fused_re_deg_median_p90": [float(np.median(re)), float(np.percentile(re, 90))],
+        "fused_te_mm_median_p90": [float(np.median(te)), float(np.percentile(te, 90))],
+        "midpoint_re_deg_median_p90": [float(np.median(re_m)), float(np.percentile(re_m, 90))],
+        "midpoint_te_mm_median_p90": [float(np.median(te_m)), float(np.percentile(te_m, 90))],
+    }
+    print(json.dumps(out, indent=1))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

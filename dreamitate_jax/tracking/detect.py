@@ -1,0 +1,200 @@
+"""Headless tool detection: the paper's initialisation (Appendix D / Sec. 4) without a person.
+
+Pipeline for one RGB frame (``(H, W, 3) uint8``, **RGB** channel order) against the clip's first
+frame (the empty scene; in a generated video, the input image):
+
+1. **Foreground** by background subtraction: a pixel is foreground when its largest per-channel
+   absolute difference to the background exceeds ``diff_thresh`` (0..255) -- unless it looks like
+   a **shadow** (darker than the background by a factor in ``[shadow_lo, shadow_hi]`` with the
+   chromaticity unchanged within ``shadow_chroma``), which cast shadows of the hand and tool are.
+2. **Hand removal** by skin colour in YCrCb: ``Cr in [133, 173]`` and ``Cb in [77, 127]``
+   (the classic Chai & Ngan skin box, OpenCV's YCrCb scaling 0..255), restricted to the
+   foreground (wooden tables are skin-coloured), opened with a 3x3 kernel (drops the thin
+   skin-coloured rims where an orange tool blends into the table) and dilated by
+   ``skin_dilate`` pixels so the hand's own anti-aliased rim goes with it.
+3. **Colour segmentation** when the tool's RGB is known: pixels within ``hue_tol`` degrees of the
+   tool's hue with saturation and value within ``sat_tol``/``val_tol`` of it (for an achromatic
+   tool, saturation < 0.25 -- hue is meaningless -- only value and low saturation are tested).
+   The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
+   skin-coloured).
+4. **Morphological clean-up** (opening then closing with elliptical kernels of diameter
+   ``open_px`` / ``close_px``),
+   **largest connected component**, plus any other component at least ``keep_frac`` of its area
+   or touching the hand (the hand often cuts the tool in two).
+
+Outputs a :class:`Detection` with the tool mask, an *ignore* mask (foreground that is not tool:
+the hand and other moving things -- unknown for render-and-compare, neither tool nor
+background), the tool's box and a found flag.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Optional, Sequence
+
+import cv2
+import numpy as np
+
+__all__ = ["DetectConfig", "Detection", "skin_mask", "color_mask", "foreground_mask", "detect_tool",
+           "detect_video"]
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    diff_thresh: int = 30
+    shadow_lo: float = 0.35
+    shadow_hi: float = 0.92
+    shadow_chroma: float = 0.04
+    cr_range: tuple = (133, 173)
+    cb_range: tuple = (77, 127)
+    skin_dilate: int = 2
+    hue_tol: float = 20.0
+    sat_tol: float = 0.35
+    val_tol: float = 0.45
+    open_px: int = 3
+    close_px: int = 5
+    keep_frac: float = 0.2
+    min_area: int = 30
+
+
+class Detection(NamedTuple):
+    """``mask (H, W) bool`` tool pixels; ``ignore (H, W) bool`` non-tool foreground (hand etc.);
+    ``bbox (4,) float32 = (u0, v0, u1, v1)`` of the mask in the camera convention's continuous
+    coordinates (pixel ``c`` spans ``[c - 0.5, c + 0.5]``); ``found`` whether a tool blob of at
+    least ``min_area`` pixels was seen."""
+
+    mask: np.ndarray
+    ignore: np.ndarray
+    bbox: np.ndarray
+    found: bool
+
+
+def _check_image(img, name: str) -> np.ndarray:
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"{name}: expected an (H, W, 3) uint8 RGB image, got {img.shape} {img.dtype}")
+    return img
+
+
+def skin_mask(img, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
+    """``(H, W) bool`` skin pixels of an RGB uint8 image by the YCrCb box of ``cfg``."""
+    ycc = cv2.cvtColor(_check_image(img, "skin_mask image"), cv2.COLOR_RGB2YCrCb)
+    cr, cb = ycc[..., 1], ycc[..., 2]
+    return (cr >= cfg.cr_range[0]) & (cr <= cfg.cr_range[1]) & (cb >= cfg.cb_range[0]) & (cb <= cfg.cb_range[1])
+
+
+def _rgb_to_hsv01(rgb) -> np.ndarray:
+    """RGB uint8 ``(..., 3)`` -> HSV with H in degrees [0, 360), S and V in [0, 1] (cv2 float path)."""
+    a = np.asarray(rgb, np.float32).reshape(-1, 1, 3) / 255.0
+    hsv = cv2.cvtColor(a, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360], S, V in [0, 1]
+    return hsv.reshape(np.shape(rgb)[:-1] + (3,))
+
+
+def color_mask(img, tool_rgb: Sequence[float], cfg: DetectConfig = DetectConfig()) -> np.ndarray:
+    """``(H, W) bool`` pixels whose HSV colour is near ``tool_rgb`` (0..255 or floats in [0, 1])."""
+    img = _check_image(img, "color_mask image")
+    c = np.asarray(tool_rgb, np.float64).reshape(3)
+    if c.max() <= 1.0:
+        c = c * 255.0
+    th, ts, tv = _rgb_to_hsv01(c.astype(np.float32))
+    hsv = _rgb_to_hsv01(img)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    if ts < 0.25:  # achromatic tool: hue undefined
+        return (np.abs(v - tv) <= cfg.val_tol) & (s <= max(0.25, ts + 0.15))
+    dh = np.abs(h - th)
+    dh = np.minimum(dh, 360.0 - dh)
+    return (dh <= cfg.hue_tol) & (np.abs(s - ts) <= cfg.sat_tol) & (np.abs(v - tv) <= cfg.val_tol) & (s >= 0.15)
+
+
+def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
+    """``(H, W) bool`` pixels that differ from ``background`` and are not shadows of it."""
+    img = _check_image(img, "foreground image")
+    bg = _check_image(background, "background image")
+    if img.shape != bg.shape:
+        raise ValueError(f"foreground: image {img.shape} and background {bg.shape} differ in shape")
+    a, b = img.astype(np.float32), bg.astype(np.float32)
+    diff = np.abs(a - b).max(-1) > cfg.diff_thresh
+    sa, sb = a.sum(-1) + 1.0, b.sum(-1) + 1.0
+    ratio = sa / sb
+    chroma = np.abs(a / sa[..., None] - b / sb[..., None]).max(-1)
+    shadow = (ratio >= cfg.shadow_lo) & (ratio <= cfg.shadow_hi) & (chroma <= cfg.shadow_chroma)
+    return diff & ~shadow
+
+
+def _kernel(px: int):
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1)) if px > 0 else None
+
+
+def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None,
+                cfg: DetectConfig = DetectConfig()) -> Detection:
+    """Detect the tool in ``img (H, W, 3) uint8 RGB`` (see the module docstring).
+
+    ``background`` is the empty scene (``None``: colour segmentation only, needs ``tool_rgb``).
+    """
+    img = _check_image(img, "detect_tool image")
+    if background is None and tool_rgb is None:
+        raise ValueError("detect_tool: needs a background image, a tool_rgb, or both")
+    H, W = img.shape[:2]
+    cand = np.ones((H, W), bool) if background is None else foreground_mask(img, background, cfg)
+    fg = cand.copy()
+    skin = skin_mask(img, cfg)
+    if background is not None:
+        skin &= fg  # only moving skin is a hand (wooden tables are skin-coloured too)
+    # opening drops thin skin-coloured rims (anti-aliased edges of orange/red tools)
+    skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, _kernel(1)) > 0
+    if cfg.skin_dilate > 0:
+        skin = cv2.dilate(skin.astype(np.uint8), _kernel(cfg.skin_dilate)) > 0
+    remove_skin = True
+    if tool_rgb is not None:
+        c = np.asarray(tool_rgb, np.float64).reshape(1, 1, 3)
+        c8 = np.clip(c * 255.0 if c.max() <= 1.0 else c, 0, 255).astype(np.uint8)
+        remove_skin = not bool(skin_mask(np.broadcast_to(c8, (1, 1, 3)).copy(), cfg)[0, 0])
+        cand &= color_mask(img, tool_rgb, cfg)
+    if remove_skin:
+        cand &= ~skin
+    m = cand.astype(np.uint8)
+    if cfg.open_px > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _kernel(max(cfg.open_px // 2, 1)))
+    if cfg.close_px > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _kernel(cfg.close_px // 2))
+    if remove_skin:
+        m &= ~skin  # closing must not grow the tool back into the hand
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        mask = np.zeros((H, W), bool)
+    else:
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        big = areas.max()
+        keep = (areas >= cfg.keep_frac * big) & (areas >= cfg.min_area)
+        if remove_skin and skin.any():
+            # pieces of the tool that the hand cut off touch the hand: keep them too
+            near_hand = cv2.dilate(skin.astype(np.uint8), _kernel(2)) > 0
+            touching = np.zeros(n, bool)
+            touching[np.unique(labels[near_hand])] = True
+            keep |= touching[1:] & (areas >= cfg.min_area)
+        mask = np.isin(labels, np.nonzero(keep)[0] + 1)
+    found = int(mask.sum()) >= cfg.min_area
+    if background is not None:
+        ignore = fg & ~mask
+    else:
+        ignore = skin & ~mask if remove_skin else np.zeros((H, W), bool)
+    if remove_skin:
+        ignore |= skin & ~mask  # the hand occludes: unknown, not background
+    if found:
+        ys, xs = np.nonzero(mask)
+        bbox = np.array([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5], np.float32)
+    else:
+        bbox = np.array([W / 2 - 0.5, H / 2 - 0.5, W / 2 + 0.5, H / 2 + 0.5], np.float32)
+    return Detection(mask=mask, ignore=ignore, bbox=bbox, found=found)
+
+
+def detect_video(frames, background=None, tool_rgb=None, cfg: DetectConfig = DetectConfig()):
+    """:func:`detect_tool` on every frame of ``frames (T, H, W, 3) uint8``; ``background`` defaults
+    to ``frames[0]``. Returns stacked ``(mask (T,H,W), ignore (T,H,W), bbox (T,4), found (T,))``."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"detect_video: frames must be (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+    if background is None:
+        background = frames[0]
+    dets = [detect_tool(f, background, tool_rgb, cfg) for f in frames]
+    return (np.stack([d.mask for d in dets]), np.stack([d.ignore for d in dets]),
+            np.stack([d.bbox for d in dets]), np.array([d.found for d in dets]))

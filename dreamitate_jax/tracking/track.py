@@ -1,0 +1,306 @@
+"""Stereo video tracking of a known tool: detection -> per-view tracking -> stereo fusion.
+
+:func:`track_stereo_video` is the public entry point. Per view, frame by frame (``lax.scan``),
+the previous pose warm-starts a fine Levenberg-Marquardt refinement (:mod:`.refine`); when its IoU
+score drops below ``redetect_thresh`` (0.8, the released code's re-detection threshold) in either
+view, both views are re-initialised from scratch (rotation hypotheses + box) inside a
+``lax.cond`` and the better of the two candidates is kept per view. The two views are vmapped.
+
+Fusion (``TrackConfig.fusion``):
+
+* ``"midpoint"`` -- the paper's (Appendix D): :func:`dreamitate_jax.stereo.fuse_stereo_poses`
+  (translation = midpoint of the rays through each view's tool origin, rotation = mean).
+* ``"joint"`` -- ours: one pose in camera 1 is refined by LM against both views at once
+  (rendered into camera 2 through the rig), so the depth comes from both silhouettes rather
+  than from two rays. Starts per frame: the midpoint fusion and each view's own estimate (one
+  view is often ambiguous -- the hand hides the tool, or it is seen end-on), plus
+  ``joint_top_k`` stereo hypotheses (tool centre triangulated from the two boxes, rotation
+  hypotheses scored by the IoU summed over both views, refined jointly at the coarse size);
+  all are refined and the one with the highest summed IoU is kept. Parallel over frames and
+  starts (vmapped).
+
+Frames where a view finds no tool, where the pose is non-finite or where the final IoU in
+either view is below ``valid_thresh`` are flagged ``valid = False`` (their poses are still
+returned, never silently passed off as good).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import geometry as geo
+from .. import stereo
+from .detect import DetectConfig, detect_video
+from .mesh import Mesh, decimate
+from .raster import crop_from_bbox
+from .refine import (
+    RefineConfig,
+    ViewObs,
+    crop_obs,
+    estimate_pose,
+    iou_score,
+    lm_refine_multi,
+    make_view_obs,
+    refine_from,
+    residuals,
+    super_fibonacci_rotations,
+    view_crop,
+)
+
+__all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo"]
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """refine: per-view estimator settings; detect: detection settings;
+    coarse_faces / fine_faces: face budgets of the scoring / refinement meshes;
+    redetect_thresh: IoU below which a view is re-initialised; valid_thresh: final IoU a frame
+    needs in both views to be valid; fusion: "joint" or "midpoint"; joint_iters/joint_sigma:
+    the joint refinement's LM iterations and softness schedule (crop px, geometric)."""
+
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    coarse_faces: int = 150
+    fine_faces: int = 400
+    redetect_thresh: float = 0.8
+    valid_thresh: float = 0.6
+    fusion: str = "joint"
+    joint_iters: int = 8
+    joint_top_k: int = 8
+    joint_sigma: tuple = (1.0, 0.5)
+
+
+class TrackResult(NamedTuple):
+    """Tracking output for a ``T``-frame stereo clip.
+
+    T_cam1_tool (T, 4, 4): the fused pose (``TrackConfig.fusion``) in camera 1 -- the action.
+    T_cam1_tool_view1 (T, 4, 4): view 1's own estimate (camera 1).
+    T_cam2_tool_view2 (T, 4, 4): view 2's own estimate (camera 2).
+    T_cam1_tool_midpoint (T, 4, 4): the paper's midpoint fusion of the two (camera 1).
+    score (T,): mean over views of the IoU of the fused pose's render with the mask.
+    score_views (T, 2): those per-view IoUs; found (T, 2): a tool was detected in the view.
+    valid (T,): found in both views, finite, and IoU >= valid_thresh in both.
+    """
+
+    T_cam1_tool: jnp.ndarray
+    T_cam1_tool_view1: jnp.ndarray
+    T_cam2_tool_view2: jnp.ndarray
+    T_cam1_tool_midpoint: jnp.ndarray
+    score: jnp.ndarray
+    score_views: jnp.ndarray
+    found: jnp.ndarray
+    valid: jnp.ndarray
+
+
+def _check_frames(frames, name):
+    f = np.asarray(frames)
+    if f.ndim != 4 or f.shape[-1] != 3 or f.dtype != np.uint8:
+        raise ValueError(f"track_stereo_video: {name} must be (T, H, W, 3) uint8 RGB, got {f.shape} {f.dtype}")
+    if f.shape[0] == 0:
+        raise ValueError(f"track_stereo_video: {name} has no frames")
+    return f
+
+
+def detect_stereo(frames1, frames2, tool_rgb=None, cfg: DetectConfig = DetectConfig(),
+                  background1=None, background2=None):
+    """Host-side (OpenCV) detection for both views -> list of two detection tuples."""
+    return [detect_video(frames1, background1, tool_rgb, cfg), detect_video(frames2, background2, tool_rgb, cfg)]
+
+
+def _default_pose(cam):
+    """A placeholder pose 0.5 m along the optical axis (score 0: triggers initialisation)."""
+    del cam
+    return geo.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 0.5]))
+
+
+def track_views(mesh_c: Mesh, mesh_f: Mesh, obs: ViewObs, rotations, cfg: TrackConfig):
+    """Per-view video tracking. ``obs`` fields have leading dims ``(V, T)``; returns
+    ``T (V, T, 4, 4)`` and ``score (V, T)``. Jittable (``cfg`` static)."""
+    rc = cfg.refine
+    V = obs.mask.shape[0]
+    obs_t = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), obs)  # (T, V, ...)
+
+    def step(carry, o):
+        T_prev, s_prev = carry
+        T_w, s_w = jax.vmap(refine_from, in_axes=(0, None, 0, None))(T_prev, mesh_f, o, rc)
+        need = jnp.any((s_w < cfg.redetect_thresh) & o.found)
+
+        def reinit(_):
+            T_r, s_r = jax.vmap(estimate_pose, in_axes=(None, None, 0, None, None))(mesh_c, mesh_f, o, rotations, rc)
+            better = s_r > s_w
+            return jnp.where(better[:, None, None], T_r, T_w), jnp.where(better, s_r, s_w)
+
+        T_n, s_n = jax.lax.cond(need, reinit, lambda _: (T_w, s_w), None)
+        # a view without a detection keeps the previous pose as its warm start (output flagged)
+        T_c = jnp.where(o.found[:, None, None], T_n, T_prev)
+        s_c = jnp.where(o.found, s_n, 0.0)
+        return (T_c, s_c), (T_n, jnp.where(o.found, s_n, 0.0))
+
+    T0 = jax.vmap(_default_pose)(obs.cam[:, 0])
+    _, (T_all, s_all) = jax.lax.scan(step, (T0, jnp.zeros((V,), jnp.float32)), obs_t)
+    return jnp.swapaxes(T_all, 0, 1), jnp.swapaxes(s_all, 0, 1)
+
+
+def _joint_refine(T_init, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, T_c2_c1, cfg: TrackConfig, size=None,
+                  sigmas=None, crop_bbox: bool = False):
+    """Refine one camera-1 pose ``(4, 4)`` against both views; returns ``(T, iou (2,))``.
+    Defaults: the fine size and the joint schedule; ``crop_bbox`` crops around the detections
+    only (coarse stage, where the start can be far off)."""
+    rc = cfg.refine
+    S = rc.fine_size if size is None else size
+    with_color = rc.color_weight > 0
+    if crop_bbox:
+        c1, c2 = crop_from_bbox(o1.bbox, S, rc.crop_margin), crop_from_bbox(o2.bbox, S, rc.crop_margin)
+    else:
+        c1 = view_crop(o1, T_init, mesh_f, S, rc.crop_margin)
+        c2 = view_crop(o2, T_c2_c1 @ T_init, mesh_f, S, rc.crop_margin)
+    co1, co2 = crop_obs(o1, c1, S, with_color), crop_obs(o2, c2, S, with_color)
+    w1 = o1.found.astype(jnp.float32)
+    w2 = o2.found.astype(jnp.float32)
+
+    def res(T, s):
+        r1 = residuals(T, mesh_f, o1.cam, co1, s, rc, S)
+        r2 = residuals(T_c2_c1 @ T, mesh_f, o2.cam, co2, s, rc, S)
+        return jnp.concatenate([w1 * r1, w2 * r2])
+
+    if sigmas is None:
+        sigmas = jnp.asarray(np.geomspace(cfg.joint_sigma[0], cfg.joint_sigma[1], cfg.joint_iters), jnp.float32)
+    T = lm_refine_multi(T_init, res, sigmas, rc.lm_lambda0, rc.max_step_rel * mesh_f.diameter, rc.max_step_rot)
+    T = jnp.where(jnp.all(jnp.isfinite(T)), T, T_init)
+    ious = jnp.stack([iou_score(T, mesh_f, o1.cam, co1, rc, S), iou_score(T_c2_c1 @ T, mesh_f, o2.cam, co2, rc, S)])
+    return T, ious
+
+
+def _joint_hypotheses(mesh_c: Mesh, o1: ViewObs, o2: ViewObs, rotations, T_c1_c2, cfg: TrackConfig):
+    """Stereo initialisation: the tool centre triangulated from the two boxes' centres (midpoint
+    of the rays), every rotation hypothesis placed there and scored by the summed IoU in both
+    views; the ``joint_top_k`` best, refined jointly at the coarse size. Returns ``(K, 4, 4)``."""
+    rc = cfg.refine
+    S = rc.coarse_size
+
+    def ray(o):
+        cu, cv = 0.5 * (o.bbox[0] + o.bbox[2]), 0.5 * (o.bbox[1] + o.bbox[3])
+        return jnp.array([(cu - o.cam[2]) / o.cam[0], (cv - o.cam[3]) / o.cam[1], 1.0])
+
+    d2 = T_c1_c2[:3, :3] @ ray(o2)
+    p, ok = stereo.triangulate_midpoint(jnp.zeros(3), ray(o1), T_c1_c2[:3, 3], d2)
+    p = jnp.where(ok, p, ray(o1) * o1.cam[0] * mesh_c.diameter / jnp.maximum(o1.bbox[2] - o1.bbox[0], 2.0))
+    c_obj = 0.5 * (mesh_c.verts.min(0) + mesh_c.verts.max(0))
+    poses = jax.vmap(lambda R: geo.make_pose(R, p - R @ c_obj))(rotations)
+    T_c2_c1 = geo.pose_inverse(T_c1_c2)
+    co1 = crop_obs(o1, crop_from_bbox(o1.bbox, S, rc.crop_margin), S, False)
+    co2 = crop_obs(o2, crop_from_bbox(o2.bbox, S, rc.crop_margin), S, False)
+
+    def score(T):
+        return iou_score(T, mesh_c, o1.cam, co1, rc, S) + iou_score(T_c2_c1 @ T, mesh_c, o2.cam, co2, rc, S)
+
+    sc = jax.lax.map(score, poses, batch_size=min(rc.hyp_batch, poses.shape[0]))
+    sc = jnp.where(jnp.isfinite(sc), sc, -1.0)
+    _, idx = jax.lax.top_k(sc, cfg.joint_top_k)
+    sig = jnp.full((rc.coarse_iters,), rc.sigma_coarse, jnp.float32)
+    T_k, _ = jax.vmap(lambda T: _joint_refine(T, mesh_c, o1, o2, T_c2_c1, cfg, S, sig, True))(poses[idx])
+    return T_k
+
+
+def _scores_at(T_c1, mesh_f, o1, o2, T_c2_c1, rc):
+    S = rc.fine_size
+    co1 = crop_obs(o1, view_crop(o1, T_c1, mesh_f, S, rc.crop_margin), S, False)
+    co2 = crop_obs(o2, view_crop(o2, T_c2_c1 @ T_c1, mesh_f, S, rc.crop_margin), S, False)
+    return jnp.stack([iou_score(T_c1, mesh_f, o1.cam, co1, rc, S), iou_score(T_c2_c1 @ T_c1, mesh_f, o2.cam, co2, rc, S)])
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
+    T_views, s_views = track_views(mesh_c, mesh_f, obs, rotations, cfg)
+    T1, T2 = T_views[0], T_views[1]
+    T_mid = stereo.fuse_stereo_poses(T1, T2, rig)
+    T_c1_c2 = rig.T_cam1_cam2
+    T_c2_c1 = geo.pose_inverse(T_c1_c2)
+    found = jnp.swapaxes(obs.found, 0, 1)  # (T, 2)
+    # a frame seen in one view only: fall back to that view's pose for the fused estimate
+    T_single = jnp.where(found[:, :1, None], T1, T_c1_c2 @ T2)
+    mid_ok = jnp.all(jnp.isfinite(T_mid), axis=(-1, -2)) & found[:, 0] & found[:, 1]
+    T_mid = jnp.where(mid_ok[:, None, None], T_mid, T_single)
+    o1 = jax.tree.map(lambda x: x[0], obs)
+    o2 = jax.tree.map(lambda x: x[1], obs)
+    if cfg.fusion == "joint":
+        # candidates: the midpoint fusion and each view's own estimate (one view is often
+        # ambiguous -- the hand hides the tool, or it is seen end-on); refined jointly, best kept
+        cands = jnp.stack([T_mid, T1, T_c1_c2 @ T2], 1)  # (T, 3, 4, 4)
+        if cfg.joint_top_k > 0:
+            T_h = jax.vmap(_joint_hypotheses, in_axes=(None, 0, 0, None, None, None))(
+                mesh_c, o1, o2, rotations, T_c1_c2, cfg)  # (T, K, 4, 4)
+            cands = jnp.concatenate([cands, T_h], 1)
+        joint = jax.vmap(jax.vmap(_joint_refine, in_axes=(0, None, None, None, None, None)),
+                         in_axes=(0, None, 0, 0, None, None))
+        T_c, iou_c = joint(cands, mesh_f, o1, o2, T_c2_c1, cfg)  # (T, C, 4, 4), (T, C, 2)
+        best = jnp.argmax(jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1), -1)
+        T_fused = jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0]
+        ious = jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0]
+    elif cfg.fusion == "midpoint":
+        T_fused = T_mid
+        ious = jax.vmap(_scores_at, in_axes=(0, None, 0, 0, None, None))(T_mid, mesh_f, o1, o2, T_c2_c1, cfg.refine)
+    else:
+        raise ValueError(f"TrackConfig.fusion must be 'joint' or 'midpoint', got {cfg.fusion!r}")
+    ious = jnp.where(found, ious, 0.0)
+    finite = jnp.all(jnp.isfinite(T_fused), axis=(-1, -2))
+    valid = finite & jnp.all(found, -1) & jnp.all(ious >= cfg.valid_thresh, -1) & (T_fused[:, 2, 3] > 0)
+    return TrackResult(
+        T_cam1_tool=T_fused,
+        T_cam1_tool_view1=T1,
+        T_cam2_tool_view2=T2,
+        T_cam1_tool_midpoint=T_mid,
+        score=jnp.mean(ious, -1),
+        score_views=ious,
+        found=found,
+        valid=valid,
+    )
+
+
+def prepare_meshes(mesh: Mesh, cfg: TrackConfig):
+    """The scoring and refinement meshes (decimated to the config's face budgets)."""
+    return decimate(mesh, cfg.coarse_faces), decimate(mesh, cfg.fine_faces)
+
+
+def track_stereo_video(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, *, config: Optional[TrackConfig] = None,
+                       background1=None, background2=None, meshes=None) -> TrackResult:
+    """Track ``mesh`` through a stereo clip.
+
+    ``frames1, frames2 (T, H, W, 3) uint8`` RGB from cameras 1 and 2 of ``rig`` (a
+    ``StereoRig`` whose intrinsics match the frames' size); ``tool_rgb`` the tool's colour
+    (0..255 or [0, 1] floats) enables colour segmentation. The empty scene for background
+    subtraction is each view's frame 0 unless ``background1/2`` are given. ``meshes`` may pass
+    precomputed ``prepare_meshes(mesh, config)``. Returns a :class:`TrackResult`.
+    """
+    cfg = TrackConfig() if config is None else config
+    f1, f2 = _check_frames(frames1, "frames1"), _check_frames(frames2, "frames2")
+    if f1.shape != f2.shape:
+        raise ValueError(f"track_stereo_video: frames1 {f1.shape} and frames2 {f2.shape} differ in shape")
+    H, W = f1.shape[1:3]
+    for name, cam in (("rig.cam1", rig.cam1), ("rig.cam2", rig.cam2)):
+        if (int(cam.width), int(cam.height)) != (W, H):
+            raise ValueError(f"track_stereo_video: {name} is {cam.width}x{cam.height} but the frames are {W}x{H}"
+                             " (resize the rig with StereoRig.crop_resize)")
+    if not isinstance(mesh, Mesh):
+        raise ValueError("track_stereo_video: mesh must be a tracking.mesh.Mesh (use load_mesh)")
+    if cfg.fusion not in ("joint", "midpoint"):
+        raise ValueError(f"TrackConfig.fusion must be 'joint' or 'midpoint', got {cfg.fusion!r}")
+    mesh_c, mesh_f = prepare_meshes(mesh, cfg) if meshes is None else meshes
+    dets = detect_stereo(f1, f2, tool_rgb, cfg.detect, background1, background2)
+    cams = [np.array([c.fx, c.fy, c.cx, c.cy], np.float32) for c in (rig.cam1, rig.cam2)]
+    T_len = f1.shape[0]
+    obs = make_view_obs(
+        mask=np.stack([d[0] for d in dets]),
+        ignore=np.stack([d[1] for d in dets]),
+        image=np.stack([f1, f2]),
+        bbox=np.stack([d[2] for d in dets]),
+        found=np.stack([d[3] for d in dets]),
+        cam=np.stack([np.broadcast_to(c, (T_len, 4)) for c in cams]),
+    )
+    rotations = jnp.asarray(super_fibonacci_rotations(cfg.refine.n_hypotheses))
+    return _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg)

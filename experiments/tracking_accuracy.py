@@ -1,0 +1,235 @@
+"""Tracking accuracy on MuJoCo-rendered stereo clips of the four tools, with a hand in view.
+
+For each tool (``dreamitate_jax.sim.tools``) we build a small MJCF scene -- a textured table, a few
+distractor objects, a shadow-casting light, the paper's stereo rig (``StereoRig.paper_default``
+seen through the 768x448 preprocessing, or a scaled-down version) -- and a mocap body carrying
+the tool's visual primitives plus a skin-coloured ellipsoid "hand" gripping its shaft. The tool
+follows a smooth held-out trajectory (random seed per tool) above the table; frame 0 of each
+clip is the empty scene (tool below the table), as in a generated video.
+
+The clips are rendered by MuJoCo's own OpenGL renderer (``dreamitate_jax.sim.render``, OSMesa on
+CPU), never by our rasteriser, and tracked with ``track_stereo_video`` using the tool's CAD mesh
+(``sim.tools.tool_mesh``). Errors (BOP definitions, ``tracking.metrics``) are reported per tool
+for the fused pose (joint refinement and the paper's midpoint fusion) and for the single views:
+median and 90th percentile of the rotation error (deg), translation error (mm) and ADD-S (mm).
+
+Rotation errors are also given modulo the tool's exact visual symmetries (rotations S of the tool
+frame under which the mesh maps onto itself, found numerically: ADD-S(S) ~ 0 while the rotation
+is not the identity -- e.g. the pusher's flat paddle is symmetric under 180 deg about its axis):
+a silhouette tracker cannot tell those poses apart, and neither can MegaPose.
+
+Usage::
+
+    python experiments/tracking_accuracy.py [--frames 6] [--scale 1.0] [--tools brush,pusher]
+        [--fusion joint|midpoint|both] [--out out/tracking_accuracy.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from dreamitate_jax import geometry as geo  # noqa: E402
+from dreamitate_jax.camera import StereoRig  # noqa: E402
+from dreamitate_jax.tracking.mesh import make_mesh, sample_surface  # noqa: E402
+from dreamitate_jax.tracking.metrics import add_s, rotation_error_deg, translation_error_mm  # noqa: E402
+from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
+from dreamitate_jax.tracking.track import TrackConfig, prepare_meshes, track_stereo_video  # noqa: E402
+
+SKIN_RGBA = "0.88 0.67 0.55 1"
+
+
+def scene_xml(tool: str, rig: StereoRig) -> str:
+    from dreamitate_jax.sim.render import camera_xml, visual_xml
+    from dreamitate_jax.sim.tools import tool_body_xml
+
+    W, H = rig.cam1.width, rig.cam1.height
+    return f"""<mujoco model="track_{tool}">
+  {visual_xml(W, H)}
+  <asset>
+    <texture name="wood" type="2d" builtin="flat" rgb1="0.62 0.55 0.47" rgb2="0.5 0.44 0.38" mark="random"
+             random="0.08" markrgb="0.55 0.5 0.43" width="256" height="256"/>
+    <material name="table" texture="wood" texrepeat="4 4"/>
+  </asset>
+  <worldbody>
+    <light pos="0.2 -0.4 1.6" dir="-0.1 0.25 -1" diffuse="0.7 0.7 0.7" castshadow="true"/>
+    <geom name="table" type="plane" size="0.8 0.8 0.01" material="table"/>
+    <geom type="box" pos="0.18 0.12 0.02" size="0.03 0.04 0.02" rgba="0.2 0.6 0.3 1"/>
+    <geom type="cylinder" pos="-0.17 0.1 0.03" size="0.03 0.03" rgba="0.7 0.2 0.2 1"/>
+    <geom type="box" pos="-0.05 0.2 0.01" size="0.06 0.02 0.01" rgba="0.3 0.3 0.6 1"/>
+    {camera_xml(rig)}
+    <body name="tool" mocap="true" pos="0 0 -1">
+      {tool_body_xml(tool)}
+      <geom name="hand" type="ellipsoid" pos="0.035 0 0.07" size="0.03 0.045 0.05" rgba="{SKIN_RGBA}"
+            contype="0" conaffinity="0" group="2"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def trajectory(n: int, seed: int) -> np.ndarray:
+    """Smooth held-out tool poses ``(n, 4, 4)`` in the world: the tool axis (+z, away from the
+    flange) points down-ish, the tool sweeps ~10 cm over the clip and turns by up to ~40 deg."""
+    rng = np.random.default_rng(seed)
+    p0 = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(0.2, 0.26)])
+    v = rng.normal(size=3) * np.array([0.012, 0.012, 0.004])
+    r0 = Rotation.from_euler("xyz", [np.pi + rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-np.pi, np.pi)])
+    w = rng.normal(size=3) * 0.06
+    out = []
+    for i in range(n):
+        R = (Rotation.from_rotvec(w * i) * r0).as_matrix()
+        out.append(np.asarray(geo.make_pose(jnp.asarray(R), jnp.asarray(p0 + v * i)), np.float64))
+    return np.stack(out)
+
+
+def render_clip(tool: str, rig: StereoRig, T_world_tool: np.ndarray):
+    import mujoco
+
+    from dreamitate_jax.sim.render import Renderer
+
+    model = mujoco.MjModel.from_xml_string(scene_xml(tool, rig))
+    data = mujoco.MjData(model)
+    W, H = rig.cam1.width, rig.cam1.height
+    frames = []
+    with Renderer(model, W, H) as r:
+        poses = [None] + list(T_world_tool)  # frame 0: the empty scene
+        for T in poses:
+            if T is None:
+                data.mocap_pos[0] = [0.0, 0.0, -1.0]
+                data.mocap_quat[0] = [1.0, 0.0, 0.0, 0.0]
+            else:
+                data.mocap_pos[0] = T[:3, 3]
+                data.mocap_quat[0] = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+            mujoco.mj_forward(model, data)
+            frames.append(np.stack([r.render(data, c, depth=False, seg=False)["rgb"] for c in ("cam1", "cam2")]))
+    frames = np.stack(frames)  # (T + 1, 2, H, W, 3)
+    return frames[:, 0], frames[:, 1]
+
+
+def symmetries(mesh, n: int = 4000) -> list:
+    """Rotations ``(3, 3)`` (quarter and half turns about the tool axes) that map the tool's
+    surface onto itself: the ADD-S between the rotated samples and an independent sample set is
+    no larger than 1.15x that of the unrotated ones (the sampling's own nearest-neighbour gap)."""
+    a = sample_surface(mesh, n, seed=11)
+    b = sample_surface(mesh, n, seed=12)
+    I = jnp.eye(4)
+
+    def gap(R):
+        T = np.eye(4)
+        T[:3, :3] = R
+        pa = jnp.asarray(np.asarray(a) @ R.T, jnp.float32)
+        d = jnp.min(jnp.sum((b[:, None, :] - pa[None, :, :]) ** 2, -1), -1)  # b -> nearest rotated a
+        return float(jnp.mean(jnp.sqrt(d)))
+
+    base = gap(np.eye(3))
+    out = [np.eye(3)]
+    for axis in np.eye(3):
+        for ang in (np.pi / 2, np.pi, 3 * np.pi / 2):
+            R = Rotation.from_rotvec(axis * ang).as_matrix()
+            if gap(R) < 1.15 * base:
+                out.append(R)
+    del I
+    return out
+
+
+def stats(x):
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"median": None, "p90": None}
+    return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90))}
+
+
+def evaluate(T_est, T_gt, pts, syms):
+    T_est = jnp.asarray(T_est, jnp.float32)
+    T_gt = jnp.asarray(T_gt, jnp.float32)
+    re = np.asarray(rotation_error_deg(T_est, T_gt))
+    re_sym = np.min(np.stack([np.asarray(rotation_error_deg(
+        T_est, T_gt @ jnp.asarray(np.block([[S, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]), jnp.float32)))
+        for S in syms]), 0)
+    te = np.asarray(translation_error_mm(T_est, T_gt))
+    ads = 1000.0 * np.asarray(add_s(T_est, T_gt, pts))
+    return {"re_deg": stats(re), "re_sym_deg": stats(re_sym), "te_mm": stats(te), "adds_mm": stats(ads),
+            "per_frame": {"re_deg": re.tolist(), "re_sym_deg": re_sym.tolist(), "te_mm": te.tolist()},
+            "T_est": np.asarray(T_est).tolist(), "T_gt": np.asarray(T_gt).tolist()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=6, help="tool frames per clip (plus the empty frame 0)")
+    ap.add_argument("--scale", type=float, default=1.0, help="image scale relative to 768x448")
+    ap.add_argument("--tools", default="gripper_left,scooper,brush,pusher")
+    ap.add_argument("--fusion", default="both", choices=["joint", "midpoint", "both"])
+    ap.add_argument("--hypotheses", type=int, default=1024)
+    ap.add_argument("--fine-size", type=int, default=96)
+    ap.add_argument("--out", default="out/tracking_accuracy.json")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+    from dreamitate_jax.sim.tools import tool_mesh as sim_tool_mesh, tool_spec
+
+    W, H = int(round(768 * args.scale)), int(round(448 * args.scale))
+    rig = StereoRig.paper_default().crop_resize(768, 448)
+    if (W, H) != (768, 448):
+        rig = rig.replace(cam1=rig.cam1.resize(W, H), cam2=rig.cam2.resize(W, H))
+    fusions = ["joint", "midpoint"] if args.fusion == "both" else [args.fusion]
+    report = {"image_size": [W, H], "frames_per_clip": args.frames, "device": str(jax.devices()[0]),
+              "hypotheses": args.hypotheses, "fine_size": args.fine_size, "tools": {}}
+    for k, tool in enumerate(args.tools.split(",")):
+        tm = sim_tool_mesh(tool)
+        mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name=tool)
+        pts = sample_surface(mesh, 2000, seed=0)
+        syms = symmetries(mesh)
+        T_world = trajectory(args.frames, seed=100 + k)
+        t0 = time.time()
+        f1, f2 = render_clip(tool, rig, T_world)
+        t_render = time.time() - t0
+        T1_gt = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
+        T2_gt = np.linalg.inv(np.asarray(rig.T_world_cam2, np.float64))[None] @ T_world
+        entry = {"faces": mesh.num_faces, "n_symmetries": len(syms), "render_s": t_render,
+                 "tool_rgb": list(tool_spec(tool).rgba[:3])}
+        for fusion in fusions:
+            cfg = TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size), fusion=fusion)
+            meshes = prepare_meshes(mesh, cfg)
+            t0 = time.time()
+            res = track_stereo_video(f1, f2, rig, mesh, config=cfg, meshes=meshes)
+            jax.block_until_ready(res)
+            t_track = time.time() - t0
+            sl = slice(1, None)  # frame 0 is the empty scene
+            entry[fusion] = {
+                "fused": evaluate(res.T_cam1_tool[sl], T1_gt, pts, syms),
+                "view1": evaluate(res.T_cam1_tool_view1[sl], T1_gt, pts, syms),
+                "view2": evaluate(res.T_cam2_tool_view2[sl], T2_gt, pts, syms),
+                "valid": np.asarray(res.valid[sl]).tolist(),
+                "frame0_valid": bool(res.valid[0]),
+                "score": np.asarray(res.score[sl]).tolist(),
+                "track_s_incl_compile": t_track,
+            }
+            if fusion == "joint":
+                entry["midpoint_of_same_run"] = evaluate(res.T_cam1_tool_midpoint[sl], T1_gt, pts, syms)
+            e = entry[fusion]["fused"]
+            print(f"{tool:14s} {fusion:8s} re {e['re_deg']['median']:.2f}/{e['re_deg']['p90']:.2f} deg "
+                  f"(sym {e['re_sym_deg']['median']:.2f}/{e['re_sym_deg']['p90']:.2f}) "
+                  f"te {e['te_mm']['median']:.2f}/{e['te_mm']['p90']:.2f} mm  valid "
+                  f"{sum(entry[fusion]['valid'])}/{args.frames}  ({t_track:.0f} s)", flush=True)
+        report["tools"][tool] = entry
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=1))
+    print(json.dumps({t: {f: v[f]["fused"]["re_sym_deg"] | {"te": v[f]["fused"]["te_mm"]} for f in fusions}
+                      for t, v in report["tools"].items()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

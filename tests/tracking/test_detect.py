@@ -1,0 +1,89 @@
+"""Detection on a synthetic scene with a known tool polygon, a skin-coloured hand blob and a shadow."""
+import cv2
+import numpy as np
+import pytest
+
+from dreamitate_jax.tracking.detect import DetectConfig, color_mask, detect_tool, detect_video, skin_mask
+
+W, H = 200, 120
+TOOL_RGB = (40, 70, 200)
+SKIN = (224, 172, 140)
+TOOL_POLY = np.array([[40, 50], [150, 30], [156, 46], [46, 68]], np.int32)
+
+
+def _scene(skin_table=False):
+    rng = np.random.default_rng(0)
+    base = (160, 130, 100) if skin_table else (120, 125, 130)  # the first one is skin-coloured in YCrCb
+    bg = np.clip(np.array(base)[None, None] + rng.normal(0, 3, (H, W, 3)), 0, 255).astype(np.uint8)
+    img = bg.copy()
+    cv2.fillPoly(img, [TOOL_POLY], TOOL_RGB)
+    cv2.ellipse(img, (70, 58), (16, 12), 20, 0, 360, SKIN, -1)  # the hand holding the handle
+    shadow = np.zeros((H, W), np.uint8)
+    cv2.circle(shadow, (150, 95), 14, 1, -1)  # a cast shadow: darker, same chromaticity
+    img[shadow > 0] = (img[shadow > 0] * 0.6).astype(np.uint8)
+    tool = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(tool, [TOOL_POLY], 1)
+    hand = np.zeros((H, W), np.uint8)
+    cv2.ellipse(hand, (70, 58), (16, 12), 20, 0, 360, 1, -1)
+    return img, bg, tool.astype(bool) & ~hand.astype(bool), hand.astype(bool)
+
+
+def _iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+def test_skin_thresholds_vs_bt601():
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (64, 64, 3)).astype(np.uint8)
+    r, g, b = [img[..., k].astype(np.float64) for k in range(3)]
+    y = 0.299 * r + 0.587 * g + 0.114 * b  # ITU-R BT.601, OpenCV's YCrCb scaling
+    cr = (r - y) * 0.713 + 128
+    cb = (b - y) * 0.564 + 128
+    ref = (cr >= 133) & (cr <= 173) & (cb >= 77) & (cb <= 127)
+    got = skin_mask(img)
+    assert (got != ref).mean() < 0.01  # rounding at the box borders only
+    assert skin_mask(np.array([[SKIN]], np.uint8))[0, 0]
+
+
+@pytest.mark.parametrize("skin_table", [False, True])
+def test_background_subtraction_skin_and_shadow(skin_table):
+    img, bg, tool, hand = _scene(skin_table)
+    d = detect_tool(img, bg)
+    assert d.found
+    band = cv2.dilate(hand.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # 4 px around the hand
+    assert _iou(d.mask & ~band, tool & ~band) > 0.95
+    assert (d.mask & ~tool).sum() <= 3  # nothing but tool
+    assert d.ignore[tool & ~d.mask].all()  # tool pixels given up next to the hand are unknown, not background
+    assert (d.mask & hand).sum() == 0  # the hand is removed ...
+    assert d.ignore[hand].mean() > 0.95  # ... and marked unknown, not background
+    assert d.mask[95, 150] == 0 and d.ignore[95, 150] == 0  # the shadow is background
+    ys, xs = np.nonzero(tool)
+    np.testing.assert_allclose(d.bbox, [xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5], atol=1.5)
+
+
+def test_color_segmentation():
+    img, bg, tool, hand = _scene()
+    cm = color_mask(img, TOOL_RGB)
+    assert _iou(cm, tool) > 0.95
+    band = cv2.dilate(hand.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    d = detect_tool(img, None, tool_rgb=np.array(TOOL_RGB) / 255.0)  # no background at all
+    assert d.found and _iou(d.mask & ~band, tool & ~band) > 0.95
+    # a distractor of another colour in the foreground is rejected when the colour is given
+    img2 = img.copy()
+    cv2.rectangle(img2, (160, 80), (190, 110), (30, 200, 40), -1)
+    d2 = detect_tool(img2, bg, tool_rgb=TOOL_RGB)
+    assert _iou(d2.mask & ~band, tool & ~band) > 0.95 and d2.mask[95, 175] == 0 and d2.ignore[95, 175]
+
+
+def test_empty_scene_and_bad_input():
+    img, bg, _, _ = _scene()
+    masks, ignore, boxes, found = detect_video(np.stack([bg, img, bg]))
+    assert found.tolist() == [False, True, False]
+    assert masks[0].sum() == 0
+    with pytest.raises(ValueError, match="uint8"):
+        detect_tool(img.astype(np.float32), bg)
+    with pytest.raises(ValueError, match="background"):
+        detect_tool(img, None)
+    with pytest.raises(ValueError, match="differ"):
+        detect_tool(img, bg[:10])
+    assert DetectConfig().cr_range == (133, 173) and DetectConfig().cb_range == (77, 127)

@@ -1,0 +1,53 @@
+"""BOP pose errors vs scipy (Rotation for angles, cKDTree for ADD-S) and numpy."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from dreamitate_jax.tracking.metrics import add, add_s, pose_errors, rotation_error_deg, translation_error_mm
+
+
+def _poses(n, seed):
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    T[:, :3, 3] = rng.normal(size=(n, 3)) * 0.1
+    return T
+
+
+def test_rotation_translation_errors_vs_scipy():
+    Te, Tg = _poses(16, 0), _poses(16, 1)
+    Te[0] = Tg[0]  # zero error
+    Te[1, :3, :3] = Tg[1, :3, :3] @ Rotation.from_rotvec([0, 0, np.pi - 1e-4]).as_matrix()  # near pi
+    re = np.asarray(rotation_error_deg(jnp.asarray(Te, jnp.float32), jnp.asarray(Tg, jnp.float32)))
+    ref = np.degrees((Rotation.from_matrix(Te[:, :3, :3]) * Rotation.from_matrix(Tg[:, :3, :3]).inv()).magnitude())
+    np.testing.assert_allclose(re[2:], ref[2:], atol=2e-2)
+    assert re[0] < 0.03 and abs(re[1] - 180.0) < 0.1
+    te = np.asarray(translation_error_mm(jnp.asarray(Te), jnp.asarray(Tg)))
+    np.testing.assert_allclose(te, 1000 * np.linalg.norm(Te[:, :3, 3] - Tg[:, :3, 3], axis=-1), rtol=1e-5)
+
+
+def test_add_and_adds_vs_scipy_kdtree():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(1500, 3)) * np.array([0.06, 0.01, 0.01])
+    Te, Tg = _poses(4, 2), _poses(4, 3)
+    Te[:, :3, 3] = Tg[:, :3, 3] + 0.003  # small translation offsets
+    Te[:, :3, :3] = Tg[:, :3, :3] @ Rotation.from_rotvec(rng.normal(size=(4, 3)) * 0.05).as_matrix()
+    a = np.asarray(add(jnp.asarray(Te), jnp.asarray(Tg), pts))
+    s = np.asarray(jax.jit(lambda a, b: add_s(a, b, pts, chunk=400))(jnp.asarray(Te), jnp.asarray(Tg)))
+    for i in range(4):
+        pe = pts @ Te[i, :3, :3].T + Te[i, :3, 3]
+        pg = pts @ Tg[i, :3, :3].T + Tg[i, :3, 3]
+        np.testing.assert_allclose(a[i], np.linalg.norm(pe - pg, axis=-1).mean(), rtol=1e-4)
+        d, _ = cKDTree(pe).query(pg, k=1)  # BOP adi: nearest estimated point for each gt point
+        np.testing.assert_allclose(s[i], d.mean(), rtol=1e-3, atol=1e-7)
+    assert np.all(s <= a + 1e-7)
+    # a symmetric object (a ring) rotated about its axis: ADD-S ~ 0, ADD large
+    th = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    ring = np.stack([0.05 * np.cos(th), 0.05 * np.sin(th), np.zeros_like(th)], -1)
+    Tr = np.eye(4)
+    Tr[:3, :3] = Rotation.from_rotvec([0, 0, 0.7]).as_matrix()
+    e = jax.jit(pose_errors)(jnp.asarray(Tr, jnp.float32), jnp.eye(4), jnp.asarray(ring, jnp.float32))
+    assert float(e["adds_mm"]) < 0.25 and float(e["add_mm"]) > 30.0
+    assert abs(float(e["re_deg"]) - np.degrees(0.7)) < 1e-3
