@@ -9,24 +9,7 @@ import jax.numpy as jnp
 from dreamitate_jax.video import pipeline as P
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _torch_single_thread():
-    # torch's intra-op thread pool spin-waits on a shared, oversubscribed CPU (100x slower here)
-    try:
-        import torch
-    except ImportError:
-        yield
-        return
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _rel(a, b):
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+from tests.helpers import rel_l2 as _rel  # noqa: E402  (torch runs single-threaded: tests/conftest.py)
 
 
 T, HW, STEPS = 5, 16, 4
