@@ -125,10 +125,6 @@ class Intrinsics:
         box = crop if crop is not None else center_crop_box(self.width, self.height, width, height)
         return self.crop(*box).resize(width, height)
 
-    def scaled_to(self, width: int, height: int) -> "Intrinsics":
-        """Alias of :meth:`resize` (no crop)."""
-        return self.resize(width, height)
-
     def to_dict(self) -> dict:
         return {"fx": float(self.fx), "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
                 "width": int(self.width), "height": int(self.height)}
