@@ -24,6 +24,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -39,6 +40,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True, help="rotation | scooping | sweeping | push_shape (paper presets)")
     p.add_argument("--config", choices=CONFIGS, default="svd", help="model size (default svd)")
     p.add_argument("--init", default=None, help="diffusers SVD folder (unet/, vae/, image_encoder/) to fine-tune")
+    p.add_argument("--init-pack", default=None,
+                   help="model pack (dreamitate_jax.video.modelpack) whose params start a new run (warm start; fresh optimizer)")
+    p.add_argument("--vae", default=None,
+                   help="model pack whose (trained) VAE replaces the config's and stays frozen (small configs)")
+    p.add_argument("--max-seconds", type=float, default=None,
+                   help="stop after this many seconds of training (a checkpoint is written; rerun to resume)")
+    p.add_argument("--export", default=None,
+                   help="write the final weights (EMA if enabled) as a model pack here (bf16 params)")
     p.add_argument("--random-init", action="store_true", help="allow --config svd without --init (benchmarks)")
     p.add_argument("--data", required=True, help="folder of episodes (dreamitate episode format)")
     p.add_argument("--split", default="train", help="use episodes whose meta extra.split is this (or unset); 'all' for every episode")
@@ -89,10 +98,13 @@ def model_config(name: str, width: int, height: int):
     if name == "svd":
         return P.PipelineConfig.svd_xt()
     if name == "small":
+        # SVD's structure at 1/10 the width: 15.5 M UNet params, so the shipped bf16 model pack
+        # (UNet + VAE + encoder) stays under 40 MB; 192x112 frames -> 24x14 latents
         return P.PipelineConfig(
-            UNetConfig.small(num_frames=25),
+            UNetConfig.small(num_frames=25, block_out_channels=(64, 128, 128, 128), num_attention_heads=(2, 4, 4, 4),
+                             cross_attention_dim=128, norm_num_groups=16),
             V.VAEConfig.small(),
-            E.SmallImageEncoderConfig(channels=(32, 64, 128), context_dim=256, grid=2, image_size=64),
+            E.SmallImageEncoderConfig(channels=(32, 64, 128), context_dim=128, grid=2, image_size=64),
         )
     if name == "tiny":
         ucfg = UNetConfig.tiny(
@@ -246,6 +258,25 @@ def main(argv=None) -> int:
         pcfg, params = P.load_pipeline(args.init)
     else:
         pcfg = model_config(args.config, width, height)
+    if args.init_pack is not None and args.init is not None:
+        raise ValueError("--init-pack: give either --init or --init-pack")
+    vae_params = None
+    if args.vae is not None:
+        from dreamitate_jax.video import modelpack as MP
+
+        vcfg_p, vp, _ = MP.load_pack(args.vae)
+        pcfg = dataclasses.replace(pcfg, vae=vcfg_p.vae)
+        vae_params = vp["vae"]
+    if args.init_pack is not None:
+        from dreamitate_jax.video import modelpack as MP
+
+        pcfg_p, params, _ = MP.load_pack(args.init_pack)
+        if vae_params is not None:
+            pcfg_p = dataclasses.replace(pcfg_p, vae=pcfg.vae)
+            params = dict(params, vae=vae_params)
+        if pcfg_p != pcfg:
+            raise ValueError(f"--init-pack: {args.init_pack} holds a different model than --config {args.config}")
+        params = jax.tree_util.tree_map(np.asarray, params)
     f = pcfg.vae.downsample_factor
     if width % f or height % f:
         raise ValueError(f"--width/--height: {width}x{height} must be divisible by the VAE factor {f}")
@@ -274,6 +305,8 @@ def main(argv=None) -> int:
     else:
         if params is None:
             params = P.init_pipeline_params(pcfg, jax.random.PRNGKey(args.seed))
+            if vae_params is not None:
+                params = dict(params, vae=jax.tree_util.tree_map(np.asarray, vae_params))
         state = T.init_train_state(params, tcfg, jax.random.PRNGKey(args.seed))
         del params
         state = S.shard_tree(state, mesh)
@@ -309,6 +342,8 @@ def main(argv=None) -> int:
         sample_cond = np.asarray(loader.make_batch(0).arrays["cond_images"][: max(args.num_samples, 1)])
     step = start
     t_last, clips_since = time.time(), 0
+    t_start = time.time()
+    stopped_early = False
     try:
         for batch in loader:
             arrays = batch.arrays
@@ -338,6 +373,13 @@ def main(argv=None) -> int:
                 (bar.write if bar is not None else print)(f"step {step} samples: {paths[0]} ...")
             if args.debug_step_sleep > 0:
                 time.sleep(args.debug_step_sleep)
+            if args.max_seconds is not None and time.time() - t_start > args.max_seconds and step < tcfg.steps:
+                if step % tcfg.checkpoint_every:
+                    ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
+                stopped_early = True
+                (bar.write if bar is not None else print)(f"step {step}: --max-seconds {args.max_seconds:g} reached, "
+                                                          "stopping (rerun with the same --out to resume)")
+                break
     finally:
         loader.close()
         ckpt.close()
@@ -347,7 +389,16 @@ def main(argv=None) -> int:
         if writer is not None:
             writer.close()
     if is_main:
-        print(f"done: step {step}, checkpoints {saved} in {out / 'checkpoints'}", flush=True)
+        print(f"{'stopped' if stopped_early else 'done'}: step {step}, checkpoints {saved} in {out / 'checkpoints'}",
+              flush=True)
+    if args.export is not None and is_main:
+        from dreamitate_jax.video import modelpack as MP
+
+        info = dict(task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
+                    motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, train_steps=int(step),
+                    ema=tcfg.ema_decay is not None)
+        files = MP.save_pack(args.export, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None), info=info)
+        print(f"exported model pack {args.export} ({sum(f.stat().st_size for f in files) / 1e6:.1f} MB)", flush=True)
     return 0
 
 

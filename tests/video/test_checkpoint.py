@@ -196,3 +196,38 @@ def test_train_video_cli_rejects_bad_arguments(tmp_path):
         train_video.main(["--task", "juggling", "--config", "tiny", "--data", str(tmp_path), "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="only --config svd"):
         train_video.main(base + ["--config", "tiny", "--init", str(tmp_path), "--data", str(tmp_path)])
+
+
+def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
+    """--vae (a trained VAE pack stays frozen), --max-seconds (stops with a checkpoint; a rerun
+    resumes), --export (a loadable bf16 model pack of the trained weights)."""
+    import dataclasses
+
+    import ml_dtypes
+
+    from dreamitate_jax.video import modelpack as MP
+    from dreamitate_jax.video import pipeline as P
+    from dreamitate_jax.video import train_cli
+    from dreamitate_jax.video.weights import flatten_params
+
+    data = make_episodes(tmp_path / "data", n=2)
+    base = train_cli.model_config("tiny", 8, 8)
+    vcfg = dataclasses.replace(base.vae, scaling_factor=0.7)
+    vae_params = P.init_pipeline_params(base, jax.random.PRNGKey(42))["vae"]
+    MP.save_pack(tmp_path / "vae", dataclasses.replace(base, vae=vcfg), {"vae": vae_params}, dtype="float32")
+    args = ["--task", "push_shape", "--config", "tiny", "--data", str(data), "--out", str(tmp_path / "run"),
+            "--vae", str(tmp_path / "vae"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "100",
+            "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "1e-2",
+            "--compilation-cache", str(tmp_path / "xla")]
+    assert train_cli.main(args + ["--max-seconds", "0"]) == 0
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
+    assert train_cli.main(args + ["--export", str(tmp_path / "pack")]) == 0
+    cfg, params, info = MP.load_model(tmp_path / "pack")
+    assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 3 and info["task"] == "push_shape"
+    for k, v in flatten_params(vae_params).items():  # frozen: exactly the given VAE (bf16-stored)
+        ref = np.asarray(v).astype(ml_dtypes.bfloat16).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(flatten_params(params["vae"])[k]), ref, err_msg=k)
+    fresh = flatten_params(P.init_pipeline_params(cfg, jax.random.PRNGKey(0))["unet"])
+    moved = sum(not np.allclose(np.asarray(flatten_params(params["unet"])[k]), np.asarray(v), atol=1e-2)
+                for k, v in fresh.items())
+    assert moved > 10  # the UNet trained (seed-0 init vs exported weights)

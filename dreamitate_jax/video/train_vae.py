@@ -1,0 +1,153 @@
+"""Train a small KL-f8 VAE with SVD's temporal decoder on task videos (then freeze it).
+
+Dreamitate fine-tunes SVD and keeps its VAE frozen. A small config trained from scratch has no
+pretrained VAE, so one is trained first on the task's own frames, then frozen while the UNet
+trains -- the same division of labour at a size one GPU trains in minutes.
+
+Objective per clip ``x (T, H, W, 3)`` in [-1, 1] (the packed 25-frame clips of the loader, so
+the temporal decoder sees the view switch at frame 13 exactly as at generation time):
+
+    z ~ q(z | x) (reparameterised),  x_hat = decode(z, chunk)          (temporal decoder)
+    loss = |x_hat - x|_1 + grad_weight * |grad x_hat - grad x|_1 + kl_weight * KL(q || N(0, I))
+
+with ``grad`` the forward differences along H and W (an edge term: without an adversarial or
+perceptual loss, L1 alone blurs the thin tool outlines the tracker needs) and KL summed over
+latent elements and averaged over frames (LDM's convention; ``kl_weight`` 1e-6 as LDM's f8
+autoencoders). After training, :func:`latent_scale` sets ``VAEConfig.scaling_factor`` to
+``1 / std`` of the posterior means, as SD / SVD chose 0.18215 for theirs, so the UNet sees
+unit-variance latents.
+
+Pure core: :func:`vae_loss`, :func:`make_vae_step` (jitted, donating), :func:`latent_scale`;
+:func:`train_vae` is the loop over a :class:`dreamitate_jax.data.ClipLoader`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable, Iterable
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import vae as vae_lib
+
+__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "latent_scale",
+           "train_vae"]
+
+
+@dataclasses.dataclass(frozen=True)
+class VAETrainConfig:
+    lr: float = 2e-4
+    warmup_steps: int = 100
+    steps: int = 2000
+    kl_weight: float = 1e-6
+    grad_weight: float = 1.0
+    grad_clip: float | None = 1.0
+    decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
+
+    def __post_init__(self):
+        if self.lr <= 0 or self.steps < 1 or self.warmup_steps < 0:
+            raise ValueError(f"VAETrainConfig: lr > 0, steps >= 1, warmup_steps >= 0 required, got {self}")
+        if self.kl_weight < 0 or self.grad_weight < 0:
+            raise ValueError("VAETrainConfig: kl_weight and grad_weight must be >= 0")
+
+
+@flax.struct.dataclass
+class VAEState:
+    step: jax.Array
+    params: Any
+    opt_state: Any
+
+
+def _tx(cfg: VAETrainConfig):
+    sched = optax.join_schedules([optax.linear_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 1)),
+                                  optax.constant_schedule(cfg.lr)], [max(cfg.warmup_steps, 1)])
+    parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip else []
+    return optax.chain(*parts, optax.adam(sched, b1=0.5, b2=0.9))
+
+
+def _to_unit(frames):
+    frames = jnp.asarray(frames)
+    return frames.astype(jnp.float32) / 127.5 - 1.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
+
+
+def vae_loss(params, vcfg: vae_lib.VAEConfig, frames, key, cfg: VAETrainConfig = VAETrainConfig()):
+    """frames (B, T, H, W, 3) uint8 or [-1, 1] -> (loss, metrics dict). See the module docstring."""
+    x = _to_unit(frames)
+    b, t = x.shape[:2]
+    mean, logvar = vae_lib.encode(params, vcfg, x.reshape((b * t,) + x.shape[2:]))
+    z = vae_lib.posterior_sample(key, mean, logvar)
+    xh = vae_lib.decode(params, vcfg, z.reshape((b, t) + z.shape[1:]), chunk=cfg.decode_chunk).astype(jnp.float32)
+    l1 = jnp.mean(jnp.abs(xh - x))
+    dh = lambda a: a[:, :, 1:] - a[:, :, :-1]
+    dw = lambda a: a[:, :, :, 1:] - a[:, :, :, :-1]
+    gl = 0.5 * (jnp.mean(jnp.abs(dh(xh) - dh(x))) + jnp.mean(jnp.abs(dw(xh) - dw(x))))
+    kl = 0.5 * jnp.sum(mean ** 2 + jnp.exp(logvar) - 1.0 - logvar) / (b * t)
+    loss = l1 + cfg.grad_weight * gl + cfg.kl_weight * kl
+    psnr = -10.0 * jnp.log10(jnp.mean(((xh - x) / 2.0) ** 2) + 1e-12)
+    return loss, {"loss": loss, "l1": l1, "grad_l1": gl, "kl": kl, "psnr": psnr}
+
+
+def init_vae_state(vcfg: vae_lib.VAEConfig, key, cfg: VAETrainConfig = VAETrainConfig(), params=None) -> VAEState:
+    if params is None:
+        params = vae_lib.init_params(vcfg, key, image_hw=(2 * vcfg.downsample_factor,) * 2, frames=1)
+    return VAEState(jnp.zeros((), jnp.int32), params, _tx(cfg).init(params))
+
+
+def make_vae_step(vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig = VAETrainConfig(), jit: bool = True) -> Callable:
+    """``step(state, frames, key) -> (state, metrics)``; metrics add ``grad_norm``."""
+    tx = _tx(cfg)
+
+    def step(state: VAEState, frames, key):
+        (_, m), g = jax.value_and_grad(vae_loss, has_aux=True)(state.params, vcfg, frames, key, cfg)
+        upd, opt = tx.update(g, state.opt_state, state.params)
+        m = dict(m, grad_norm=optax.tree.norm(g))
+        return VAEState(state.step + 1, optax.apply_updates(state.params, upd), opt), m
+
+    return jax.jit(step, donate_argnums=(0,)) if jit else step
+
+
+def latent_scale(params, vcfg: vae_lib.VAEConfig, frames_batches: Iterable) -> float:
+    """``1 / std`` of the posterior means over the given batches of frames (B, T, H, W, 3)."""
+    enc = jax.jit(lambda p, x: vae_lib.encode(p, vcfg, x)[0])
+    s1 = s2 = n = 0.0
+    for fr in frames_batches:
+        x = _to_unit(fr)
+        m = np.asarray(enc(params, x.reshape((-1,) + x.shape[2:])), np.float64)
+        s1, s2, n = s1 + m.sum(), s2 + (m ** 2).sum(), n + m.size
+    if n == 0:
+        raise ValueError("latent_scale: no frames")
+    var = s2 / n - (s1 / n) ** 2
+    return float(1.0 / np.sqrt(max(var, 1e-12)))
+
+
+def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_seconds: float | None = None,
+              log: Callable[[str], None] = print, log_every: int = 50, params=None):
+    """Train on ``loader`` batches (``batch.arrays["frames"]``) for ``cfg.steps`` steps or until
+    ``max_seconds``. Returns ``(params, VAEConfig with the fitted scaling_factor, history)``."""
+    k_init, k_run = jax.random.split(key)
+    state = init_vae_state(vcfg, k_init, cfg, params)
+    step_fn = make_vae_step(vcfg, cfg)
+    t0 = time.time()
+    hist, held = [], []
+    for i, batch in enumerate(loader):
+        if i >= cfg.steps or (max_seconds is not None and time.time() - t0 > max_seconds):
+            break
+        fr = batch.arrays["frames"]
+        if len(held) < 4:
+            held.append(np.asarray(fr))
+        state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, i))
+        if (i + 1) % log_every == 0:
+            m = {k: float(v) for k, v in jax.device_get(m).items()}
+            m["step"], m["seconds"] = i + 1, time.time() - t0
+            hist.append(m)
+            log("vae step {step} loss={loss:.4f} l1={l1:.4f} psnr={psnr:.2f} kl={kl:.1f} ({seconds:.0f} s)".format(**m))
+    params = jax.device_get(state.params)
+    if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
+        raise FloatingPointError("train_vae: non-finite params after training (lower lr?)")
+    scale = latent_scale(params, vcfg, held)
+    return params, dataclasses.replace(vcfg, scaling_factor=scale), hist

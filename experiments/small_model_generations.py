@@ -1,0 +1,126 @@
+"""How well the small video model's dreams end where the demonstrator's tool ended (P5).
+
+For each held-out push-shape test episode (``dreamitate collect --split test``), the model
+generates a stereo video from the episode's first frames (camera 1 and 2, the loader's exact
+preprocessing); the tool is tracked in the generated video with the P6 tracker; the last frame
+with a valid track gives the dreamed tool's final position, which is compared with the
+demonstrator's tool at that time (``tool_poses.npz``, world frame). A scene counts as a hit
+when the two are within ``--radius`` (2 cm). Scenes whose dream cannot be tracked (no valid
+frame) count as misses and are listed. Writes ``OUT/generations.json`` and a PNG strip of the
+first ``--strips`` generated stereo videos (row pairs: camera 1, camera 2; first column the
+conditioning image).
+
+    python experiments/small_model_generations.py --checkpoint assets/checkpoints/push_shape_small \\
+        --data data/push_test --n 32 --out out/p5_generations
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="test episodes")
+    p.add_argument("--n", type=int, default=32)
+    p.add_argument("--out", required=True)
+    p.add_argument("--radius", type=float, default=0.02, help="hit radius (m)")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--strips", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+
+    import cv2
+    import jax
+
+    from dreamitate_jax.camera import atomic_write_text
+    from dreamitate_jax.data import episode as ep
+    from dreamitate_jax.data.clips import task_spec
+    from dreamitate_jax.data.loader import ClipLoader
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking.mesh import make_mesh
+    from dreamitate_jax.tracking.track import prepare_meshes, TrackConfig, track_stereo_video
+    from dreamitate_jax.video import modelpack as MP
+    from dreamitate_jax.video import pipeline as P
+    from dreamitate_jax.video.train_cli import _strip
+
+    cfg, params, info = MP.load_model(a.checkpoint)
+    w, h = int(info["width"]), int(info["height"])
+    listing = ep.list_episodes(a.data)
+    paths = listing.complete[: a.n]
+    if len(paths) < a.n:
+        print(f"warning: only {len(paths)} complete episodes in {a.data}", flush=True)
+    loader = ClipLoader(paths, width=w, height=h, batch_size=len(paths), seed=0, spec=task_spec("push_shape"),
+                        shuffle=False, workers=4, success_only=False)
+    arr = loader.make_batch(0).arrays
+    loader.close()
+    cond = arr["cond_images"]  # (N, 2, h, w, 3)
+    t0 = time.time()
+    vids = []
+    for i in range(0, len(paths), a.batch):
+        key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
+        v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
+                           num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
+                           motion_bucket_id=int(info["motion_bucket_id"]))
+        vids.append(np.asarray(jax.device_get(v)))
+    vids = np.concatenate(vids)
+    gen_s = time.time() - t0
+
+    tm = tools.tool_mesh("pusher")
+    mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name="pusher")
+    tcfg = TrackConfig()
+    meshes = prepare_meshes(mesh, tcfg)
+    rgb = tools.tool_spec("pusher").rgba[:3]
+    s = cfg.split
+    rows, t1 = [], time.time()
+    for i, path in enumerate(paths):
+        e = ep.read_episode(path)
+        rig = e.rig.crop_resize(w, h)
+        vid = vids[i]
+        f1 = np.concatenate([vid[:1], vid[1:s]])  # frame 0 = the scene (background)
+        f2 = np.concatenate([cond[i, 1][None], vid[s:]])
+        tr = track_stereo_video(f1, f2, rig, mesh, tool_rgb=rgb, meshes=meshes, config=tcfg)
+        valid = np.asarray(tr.valid)[1:]
+        idx = arr["source_index"][i, 1:s]  # source frame of each tracked step
+        T_w_c1 = np.asarray(rig.T_world_cam1)
+        row = dict(episode=str(path.name if hasattr(path, "name") else path), valid_frames=int(valid.sum()))
+        if valid.any():
+            k = int(np.nonzero(valid)[0][-1])
+            T_dream = T_w_c1 @ np.asarray(tr.T_cam1_tool)[1 + k]
+            T_demo = e.tool_poses.T_world_tool[int(idx[k]), 0]
+            row.update(dist_m=float(np.linalg.norm(T_dream[:3, 3] - T_demo[:3, 3])), frame=int(1 + k),
+                       dream_xyz=[round(float(x), 4) for x in T_dream[:3, 3]],
+                       demo_xyz=[round(float(x), 4) for x in T_demo[:3, 3]])
+        row["hit"] = bool(row.get("dist_m", np.inf) <= a.radius)
+        rows.append(row)
+    track_s = time.time() - t1
+    hits = sum(r["hit"] for r in rows)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = dict(checkpoint=str(a.checkpoint), n=len(rows), radius_m=a.radius, hit_fraction=hits / max(len(rows), 1),
+               untracked=[r["episode"] for r in rows if r["valid_frames"] == 0],
+               median_dist_m=float(np.median([r.get("dist_m", np.inf) for r in rows])) if rows else None,
+               generate_s=round(gen_s, 2), track_s=round(track_s, 2), device=jax.devices()[0].device_kind,
+               per_episode=rows)
+    atomic_write_text(out / "generations.json", json.dumps(res, indent=1))
+    strips = [_strip(cond[i], vids[i], s) for i in range(min(a.strips, len(rows)))]
+    if strips:
+        img = np.concatenate([np.pad(st, ((0, 6), (0, 0), (0, 0))) for st in strips])
+        tmp = out / ".generations.tmp.png"
+        cv2.imwrite(str(tmp), img[..., ::-1])
+        tmp.replace(out / "generations.png")
+    print(json.dumps({k: v for k, v in res.items() if k != "per_episode"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""Train the small push-shape video model that the demo and the evaluations use.
+
+Two stages, each resumable, in one run folder:
+
+1. **VAE** (``OUT/vae``, a model pack holding only the VAE): the small KL-f8 VAE with SVD's
+   temporal decoder, trained from scratch on the packed training clips
+   (:mod:`dreamitate_jax.video.train_vae`), then frozen; its latent scale is fitted so the
+   UNet sees unit-variance latents. Skipped when ``OUT/vae`` exists.
+2. **UNet + image encoder** through ``dreamitate train-video --config small`` (the same code
+   path as the paper-size fine-tuning: orbax checkpoints in ``OUT/unet``, exact resume when
+   rerun with the same ``--out``), with the VAE of stage 1 frozen; at the end the weights
+   (EMA) are exported as a bf16 model pack (``--export``, default ``OUT/pack``).
+
+Across machines (the GPU lent here keeps nothing between calls, and only 64 MiB travel back)
+the optimizer state does not come along: ``--init-pack PACK`` continues from an exported pack's
+weights with a fresh optimizer.
+
+Data: ``dreamitate collect --task push_shape --split train --episodes N --out DATA --size
+384x224 --fps 6`` (the episodes are 2.0 s, the clip the model sees).
+
+Example (what trained ``assets/checkpoints/push_shape_small``; see experiments/RESULTS.md)::
+
+    python experiments/train_small_push.py --data data/push_train --out runs/push_small \\
+        --vae-seconds 100 --unet-seconds 360 --export assets/checkpoints/push_shape_small
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="push-shape training episodes")
+    p.add_argument("--out", required=True, help="run folder (resumed if present)")
+    p.add_argument("--width", type=int, default=192)
+    p.add_argument("--height", type=int, default=112)
+    p.add_argument("--vae-steps", type=int, default=4000)
+    p.add_argument("--vae-seconds", type=float, default=None, help="wall-clock budget of the VAE stage")
+    p.add_argument("--vae-batch", type=int, default=8)
+    p.add_argument("--vae-lr", type=float, default=2e-4)
+    p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
+    p.add_argument("--unet-seconds", type=float, default=None, help="wall-clock budget of this run's UNet stage")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--ema-decay", type=float, default=0.999)
+    p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
+    p.add_argument("--export", default=None, help="model pack to write at the end (default OUT/pack)")
+    p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
+    p.add_argument("--cache-dir", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+
+    import jax
+
+    from dreamitate_jax.data.clips import task_spec
+    from dreamitate_jax.data.loader import ClipLoader
+    from dreamitate_jax.video import modelpack as MP
+    from dreamitate_jax.video import train_cli
+    from dreamitate_jax.video import train_vae as TV
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = task_spec("push_shape")
+    episodes, _ = train_cli._select_episodes(a.data, "train")
+    print(f"{len(episodes)} training episodes in {a.data}; device {jax.devices()[0].device_kind}", flush=True)
+    cache = a.cache_dir or str(out / "clip_cache")
+
+    vae_dir = out / "vae"
+    if not MP.is_pack(vae_dir):
+        t0 = time.time()
+        pcfg = train_cli.model_config("small", a.width, a.height)
+        vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk)
+        loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
+                            spec=spec, max_steps=a.vae_steps, workers=a.workers, prefetch=4, cache_dir=cache)
+        try:
+            vparams, vae_cfg, hist = TV.train_vae(loader, pcfg.vae, vcfg, jax.random.PRNGKey(a.seed + 17),
+                                                  max_seconds=a.vae_seconds)
+        finally:
+            loader.close()
+        pcfg = pcfg.__class__(pcfg.unet, vae_cfg, pcfg.embedder, pcfg.num_frames, pcfg.split, pcfg.decode_chunk,
+                              pcfg.sigma_min, pcfg.sigma_max, pcfg.rho)
+        last = hist[-1] if hist else {}
+        MP.save_pack(vae_dir, pcfg, {"vae": vparams}, dtype="float32",
+                     info=dict(task="push_shape", width=a.width, height=a.height, vae_steps=last.get("step"),
+                               vae_psnr=last.get("psnr"), vae_l1=last.get("l1"), scaling_factor=vae_cfg.scaling_factor))
+        print(f"VAE: {last.get('step')} steps in {time.time() - t0:.0f} s, PSNR {last.get('psnr', float('nan')):.2f} dB, "
+              f"latent scale {vae_cfg.scaling_factor:.4f} -> {vae_dir}", flush=True)
+    else:
+        print(f"VAE: using {vae_dir}", flush=True)
+
+    export = a.export or str(out / "pack")
+    argv_t = ["--task", "push_shape", "--config", "small", "--data", a.data, "--out", str(out / "unet"),
+              "--vae", str(vae_dir), "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),
+              "--warmup-steps", "200", "--ema-decay", str(a.ema_decay), "--width", str(a.width),
+              "--height", str(a.height), "--seed", str(a.seed), "--workers", str(a.workers), "--prefetch", "6",
+              "--cache-dir", cache, "--log-every", "100", "--checkpoint-every", "1000", "--keep", "1",
+              "--sample-every", "0", "--export", export, "--sync-checkpoints"]
+    if a.unet_seconds is not None:
+        argv_t += ["--max-seconds", str(a.unet_seconds)]
+    if a.init_pack is not None:
+        argv_t += ["--init-pack", a.init_pack]
+    if a.no_progress:
+        argv_t.append("--no-progress")
+    rc = train_cli.main(argv_t)
+    info = json.loads((Path(export) / "pipeline.json").read_text())["info"] if MP.is_pack(export) else {}
+    print(json.dumps({"export": export, "info": info}), flush=True)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

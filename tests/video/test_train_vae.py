@@ -1,0 +1,56 @@
+"""The small-VAE trainer: loss terms against analytic values, it learns, the latent scale."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamitate_jax.video import train_vae as TV
+from dreamitate_jax.video import vae as V
+
+VCFG = V.VAEConfig(block_out_channels=(8, 8), layers_per_block=1, latent_channels=4, norm_num_groups=8)
+
+
+def _clip(seed=0, b=2, t=4, h=16, w=16):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (b, 1, h // 4, w // 4, 3)).repeat(4, 2).repeat(4, 3)
+    return np.broadcast_to(base, (b, t, h, w, 3)).astype(np.uint8).copy()
+
+
+def test_loss_terms_match_analytic():
+    params = V.init_params(VCFG, jax.random.PRNGKey(1), image_hw=(4, 4), frames=1)
+    fr = _clip()
+    key = jax.random.PRNGKey(3)
+    cfg = TV.VAETrainConfig(kl_weight=0.0, grad_weight=0.0, decode_chunk=None)
+    _, m = TV.vae_loss(params, VCFG, fr, key, cfg)
+    # recompute the reconstruction from the same posterior sample, by hand in numpy
+    x = fr.astype(np.float64) / 127.5 - 1.0
+    mean, logvar = V.encode(params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:]), jnp.float32))
+    mean, logvar = np.asarray(mean, np.float64), np.asarray(logvar, np.float64)
+    eps = np.asarray(jax.random.normal(key, mean.shape), np.float64)
+    z = mean + np.exp(logvar / 2) * eps
+    xh = np.asarray(V.decode(params, VCFG, jnp.asarray(z.reshape((2, 4) + z.shape[1:]), jnp.float32)), np.float64)
+    np.testing.assert_allclose(float(m["l1"]), np.abs(xh - x).mean(), rtol=1e-4)
+    gh = np.abs(np.diff(xh, axis=2) - np.diff(x, axis=2)).mean()
+    gw = np.abs(np.diff(xh, axis=3) - np.diff(x, axis=3)).mean()
+    np.testing.assert_allclose(float(m["grad_l1"]), 0.5 * (gh + gw), rtol=1e-4)
+    # KL(N(m, s^2) || N(0, 1)) = log(1/s) + (s^2 + m^2)/2 - 1/2 per element, summed, per frame
+    s = np.exp(logvar / 2)
+    kl = (np.log(1 / s) + (s ** 2 + mean ** 2) / 2 - 0.5).sum() / 8
+    np.testing.assert_allclose(float(m["kl"]), kl, rtol=1e-4)
+    mse = ((xh - x) / 2) ** 2
+    np.testing.assert_allclose(float(m["psnr"]), -10 * np.log10(mse.mean()), rtol=1e-4)
+
+
+def test_training_reduces_reconstruction_error_and_scale_whitens():
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=5, steps=60, decode_chunk=2)
+    state = TV.init_vae_state(VCFG, jax.random.PRNGKey(0), cfg)
+    step = TV.make_vae_step(VCFG, cfg)
+    fr = jnp.asarray(_clip(1))
+    l1 = []
+    for i in range(cfg.steps):
+        state, m = step(state, fr, jax.random.PRNGKey(i))
+        l1.append(float(m["l1"]))
+    assert np.mean(l1[-5:]) < 0.5 * np.mean(l1[:3]), (l1[:3], l1[-5:])
+    scale = TV.latent_scale(state.params, VCFG, [np.asarray(fr)])
+    x = np.asarray(fr, np.float32) / 127.5 - 1
+    mean, _ = V.encode(state.params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:])))
+    np.testing.assert_allclose(np.std(np.asarray(mean, np.float64) * scale), 1.0, rtol=1e-3)
