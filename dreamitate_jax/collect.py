@@ -119,8 +119,9 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
                 state["r"].close()
         if res.success != probe.success or not np.array_equal(res.T_world_tool, probe.T_world_tool):
             raise RuntimeError(f"{path}: the rendered rerun of seed {eseed} differs from its dry run")
-        tool = res.scene.arms[0].tool
-        poses = make_tool_poses([tool], res.T_world_tool, rig)
+        names = [mnt.tool for mnt in res.scene.arms]  # rotation: gripper_left, gripper_right
+        tool = names[0] if len(names) == 1 else names
+        poses = make_tool_poses(names, res.T_world_tool, rig)
         extra = dict(split=split, index=int(index), attempt=attempt, run_seed=int(seed),
                      demonstrator="human-like v1 (free-floating tool, hand)" if hand else "free-floating tool",
                      tool=tool, tool_visible_from_frame=1,
@@ -194,7 +195,7 @@ def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dreamitate collect", description="Record simulated stereo demonstrations.")
-    p.add_argument("--task", required=True, help="push_shape | sweeping (rotation, scooping: not yet)")
+    p.add_argument("--task", required=True, help="rotation | scooping | sweeping | push_shape")
     p.add_argument("--split", default="train", choices=("train", "test"))
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--episodes", type=int, help="number of episodes")

@@ -1,26 +1,36 @@
 """Human-like demonstrators: a free-floating tool (no robot arm) moved the way a person moves it.
 
-A demonstration scene is the task's scene (:mod:`dreamitate_jax.sim.tasks`) with the arm and
-its actuators removed and two mocap bodies added: ``demo_tool`` (the task's tool, the same
-visual and collision primitives as on the robot, pushing the objects physically: a mocap body
-is kinematic and infinitely heavy) and ``hand`` (:mod:`dreamitate_jax.sim.hand`, visual only).
-C MuJoCo steps the physics at the scene's timestep; at every step the mocap poses are set
-from the demonstrator's plan, so the objects respond to the tool as they would to a person's.
+A demonstration scene is the task's scene (:mod:`dreamitate_jax.sim.tasks`) with the arm(s) and
+their actuators removed and, per arm, two mocap bodies added: the task's tool (``demo_tool``;
+bimanual rotation: ``demo_tool_left`` / ``demo_tool_right``), with the same visual and collision
+primitives as on the robot, pushing the objects physically (a mocap body is kinematic and
+infinitely heavy), and a hand (``hand`` / ``hand_left`` / ``hand_right``,
+:mod:`dreamitate_jax.sim.hand`, visual only).  C MuJoCo steps the physics at the scene's
+timestep; at every step the mocap poses are set from the demonstrator's plan, so the objects
+respond to the tool as they would to a person's.
 
 How it moves like a person:
 
 * motion is a queue of **minimum-jerk** segments (``10 t^3 - 15 t^4 + 6 t^5``) between poses;
 * **varied speed**: each episode draws a speed factor, each segment a duration jitter, and the
   plan is time-scaled to finish inside the clip the video model sees
-  (:attr:`dreamitate_jax.data.clips.ClipSpec.covered_s`: 2.0 s for push-shape, 2.4 s for
-  sweeping, counted from frame 0, which is the empty scene);
-* **tremor**: a sum of 6-11 Hz sinusoids (~0.4 mm, ~0.3 deg) on top of the plan;
+  (:attr:`dreamitate_jax.data.clips.ClipSpec.covered_s`: 2.0 s for push-shape and rotation,
+  2.4 s for sweeping and scooping, counted from frame 0, which is the empty scene);
+* **tremor**: a sum of 6-11 Hz sinusoids (~0.4 mm, ~0.3 deg) on top of the plan, one per hand;
 * **multi-modal choices**, drawn per episode: push-shape -- which face of the shape to push,
   one or two pushes, which of the two pushes turns it; sweeping -- which particle, and which
-  way round an obstacle (a left or right detour);
+  way round an obstacle (a left or right detour); rotation -- where along the object's faces
+  the two pads pinch and how high, how hard, how far it turns (30-60 deg) and how fast;
+  scooping -- the drag heading (entry side), the dig angle, the carry route round / over the
+  distractors, which way the wrist turns to pour;
 * **closed loop** like a person watching the scene: push-shape replans its next push from the
   shape's actual pose after each push; sweeping steers the brush sideways to keep the particle
-  in front of its centre.
+  in front of its centre; rotation and scooping plan from the scene's state when the hand comes
+  in (the object's actual pose; the settled pile).
+
+Multi-step push-shape (``DemoConfig(steps=N)``): consecutive clip-long windows, each starting
+with the tool out of view, as the paper's push-shape recordings are ("pushed to a location in
+multiple steps"); see :class:`DemoConfig`.
 
 Frame 0 (``t = 0``) shows the scene without tool or hand (both parked far above the cameras);
 the tool appears at its first pose at frame 1.
@@ -45,10 +55,11 @@ from dreamitate_jax.data.clips import task_spec
 from dreamitate_jax.sim import hand as hand_mod
 from dreamitate_jax.sim import scenes, tools
 
-__all__ = ["DEMO_TASKS", "DemoConfig", "DemoResult", "scene_key", "demo_scene_xml", "min_jerk",
+__all__ = ["DEMO_TASKS", "DemoConfig", "DemoResult", "scene_key", "demo_scene_xml", "min_jerk", "tool_body_names",
+           "hand_body_names", "tool_geom_prefixes", "object_extents", "ROT_SHOULDERS",
            "run_demonstration", "PARK_POS", "push_faces", "PUSH_SUCCESS_IOU", "PUSH_SUCCESS_ROT_DEG"]
 
-DEMO_TASKS = ("push_shape", "sweeping")
+DEMO_TASKS = ("push_shape", "sweeping", "rotation", "scooping")
 PARK_POS = np.array([0.0, 0.0, 5.0])  # tool / hand position while not in the scene (out of view)
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing at the table (as the tasks' experts)
 TOOL_BODY = "demo_tool"
@@ -57,9 +68,19 @@ HAND_BODY = "hand"
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-    """fps: video frame rate; duration_s: recording length (None: the task's clip duration);
-    motion_s: the motion must be finished by then (None: the clip's covered time minus 0.1 s);
-    tremor_mm / tremor_deg: tremor amplitudes; hand: add the hand and forearm."""
+    """fps: video frame rate; duration_s: recording length (None: the task's clip duration,
+    times ``steps``); motion_s: the motion must be finished by then (None: the clip's covered
+    time minus 0.1 s; per step); tremor_mm / tremor_deg: tremor amplitudes; hand: add the hand
+    and forearm.
+
+    steps (push-shape only): a multi-step demonstration, as the paper's push-shape recordings
+    ("an object is pushed to a location in multiple steps"): up to ``steps`` consecutive
+    windows of one clip duration each; every window starts with the tool out of view (its first
+    frame shows the scene, as a clip's frame 0 must), the person pushes inside the window's
+    covered time, replanning from the shape's pose, and withdraws.  The recording stops at the
+    first window boundary where the shape sits on its target (IoU >= 0.85 and yaw error <= 7
+    deg: the person sees it is done) or after the last window; success is the task metric at the
+    end of the episode, as for one step."""
 
     fps: float = 30.0
     duration_s: float | None = None
@@ -67,10 +88,11 @@ class DemoConfig:
     tremor_mm: float = 0.4
     tremor_deg: float = 0.3
     hand: bool = True
+    steps: int = 1
 
 
 class DemoResult(NamedTuple):
-    T_world_tool: np.ndarray  # (T, 4, 4) tool pose at each video frame (frame 0: parked)
+    T_world_tool: np.ndarray  # (T, 4, 4) tool pose at each video frame (frame 0: parked); (T, K, 4, 4) for K tools
     success: bool
     metrics: dict  # task metric numbers (floats) + the demonstrator's choices
     objects: tuple  # the scene's object ids
@@ -109,23 +131,48 @@ def _wrap(a):
 # ---------------------------------------------------------------- scene
 
 
+def tool_body_names(scene: scenes.Scene) -> tuple:
+    """Mocap body names of the scene's tools: ``("demo_tool",)`` for one tool, else
+    ``("demo_tool_<prefix>", ...)`` (e.g. ``demo_tool_left``, ``demo_tool_right``)."""
+    if len(scene.arms) == 1:
+        return (TOOL_BODY,)
+    return tuple(f"{TOOL_BODY}_{mnt.prefix.rstrip('_')}" for mnt in scene.arms)
+
+
+def hand_body_names(scene: scenes.Scene) -> tuple:
+    """Mocap body names of the hands (one per tool): ``("hand",)`` or ``("hand_<prefix>", ...)``."""
+    if len(scene.arms) == 1:
+        return (HAND_BODY,)
+    return tuple(f"{HAND_BODY}_{mnt.prefix.rstrip('_')}" for mnt in scene.arms)
+
+
+def tool_geom_prefixes(scene: scenes.Scene) -> tuple:
+    """Geom-name prefixes of the demonstration tools (``demo_`` or ``demo_<prefix>``)."""
+    if len(scene.arms) == 1:
+        return ("demo_",)
+    return tuple(f"demo_{mnt.prefix}" for mnt in scene.arms)
+
+
 def demo_scene_xml(scene: scenes.Scene, hand: bool = True) -> str:
-    """The task scene's MJCF without arms and actuators, plus the mocap tool (and hand)."""
+    """The task scene's MJCF without arms and actuators, plus a mocap tool (and hand) per arm."""
     root = ET.fromstring(scene.xml)
     world = root.find("worldbody")
-    if world is None or len(scene.arms) != 1:
-        raise ValueError(f"scene {scene.task}: demonstrations support one-tool scenes, got {len(scene.arms)} arms")
+    if world is None or len(scene.arms) not in (1, 2):
+        raise ValueError(f"scene {scene.task}: demonstrations support one or two tools, got {len(scene.arms)} arms")
     for mnt in scene.arms:
         for b in list(world):
             if b.tag == "body" and b.get("name") == f"{mnt.prefix}base":
                 world.remove(b)
     for act in root.findall("actuator"):
         root.remove(act)
-    tool = scene.arms[0].tool
-    frag = (f'<root><body name="{TOOL_BODY}" mocap="true" pos="{PARK_POS[0]} {PARK_POS[1]} {PARK_POS[2]}">'
-            f'{tools.tool_body_xml(tool, "demo_")}</body>')
-    if hand:
-        frag += hand_mod.hand_body_xml(HAND_BODY)
+    frag = "<root>"
+    for k, (mnt, body, gp, hb) in enumerate(zip(scene.arms, tool_body_names(scene), tool_geom_prefixes(scene),
+                                                hand_body_names(scene))):
+        pp = PARK_POS + np.array([0.4 * k, 0.0, 0.0])
+        frag += (f'<body name="{body}" mocap="true" pos="{pp[0]} {pp[1]} {pp[2]}">'
+                 f'{tools.tool_body_xml(mnt.tool, gp)}</body>')
+        if hand:
+            frag += hand_mod.hand_body_xml(hb)
     frag += "</root>"
     for el in ET.fromstring(frag):
         world.append(el)
@@ -171,6 +218,7 @@ _PADDLE_HALF = 0.01  # pusher paddle half-thickness along its push direction (to
 _PADDLE_HALF_W = 0.037  # usable half-width of the 80 mm paddle (tool y)
 _PUSH_Z = 0.18 + 0.002  # tool origin height with the paddle 2 mm above the table
 _PRE = 0.02  # pre-contact standoff behind the face (m)
+_V_MAX = 0.35  # fastest push (m/s)
 
 
 def _box_corners2d(boxes: np.ndarray) -> np.ndarray:
@@ -341,7 +389,21 @@ class _PushShapeDemo:
         self.sym = int(self.meta["symmetry"])
         self.v_pref = rng.uniform(0.09, 0.15)
         self.n_pushes = 0
+        self.step, self.step_pushes = 0, 0
+        self.multi_step = False  # set by the runner for multi-step episodes
         self.choices = []
+
+    def begin_step(self, k: int, t_end: float):
+        """Start demonstration step ``k`` (multi-step episodes), its motion ending by ``t_end``."""
+        self.step, self.t_end, self.step_pushes = int(k), float(t_end), 0
+
+    def done(self, d, rig) -> bool:
+        """The shape visibly sits on its target (a margin inside the success criterion)."""
+        from dreamitate_jax.sim.tasks import push_shape as ps
+
+        met = ps.metric(np.asarray(self.meta["boxes"], np.float32), self.pose(d).astype(np.float32),
+                        np.asarray(self.meta["target"], np.float32), self.sym, rig)
+        return float(met["iou"]) >= 0.85 and float(met["rot_err_deg"]) <= 7.0
 
     def pose(self, d):
         q = d.qpos[self.qadr:self.qadr + 7]
@@ -370,7 +432,7 @@ class _PushShapeDemo:
         fixed = self._plan_time(pushes, 1e9, not first)
         if fixed + length / self.v_pref <= left:
             return self.v_pref
-        if left - fixed <= 0 or length / (left - fixed) > 0.35:
+        if left - fixed <= 0 or length / (left - fixed) > _V_MAX:
             return None
         return length / (left - fixed)
 
@@ -380,29 +442,41 @@ class _PushShapeDemo:
         tgt = np.asarray(self.meta["target"])
         period = 2 * math.pi / self.sym
         rot_err = abs((cur[2] - tgt[2] + period / 2) % period - period / 2)
-        if not first and (np.linalg.norm(cur[:2] - tgt[:2]) < 0.003 and rot_err < math.radians(2.0) or self.n_pushes >= 4):
+        later = not first or self.step > 0  # a step after the first may find nothing left to do
+        if later and (np.linalg.norm(cur[:2] - tgt[:2]) < 0.003 and rot_err < math.radians(2.0) or self.step_pushes >= 4):
             return None
+        must = first and self.step == 0  # the episode's first push must exist (else: no demonstration)
         left = self.t_end - t
         pushes = self._choose(cur, 2 if first else 1)
         if pushes is None and first:  # no two-push plan: start with the best correcting push
             pushes = self._choose(cur, 1)
         if pushes is None:
-            if first:
+            if must:
                 raise RuntimeError("push-shape demonstrator: no push plan reaches the target")
             return None
         v = self._fit_speed(pushes, left, first)
         if v is None and first and len(pushes) > 1:  # too long: start with one correcting push
             pushes = self._choose(cur, 1)
             v = None if pushes is None else self._fit_speed(pushes, left, first)
+        if v is None and pushes is not None and self.multi_step:
+            # too long for this step's time: push part of the way (at the fastest speed), the
+            # next step carries on from where it leaves the shape
+            a_, m_, S_, dth_, o_ = pushes[0]
+            fixed = self._plan_time(pushes[:1], 1e9, not first)
+            S_fit = _V_MAX * (left - fixed) - _PRE
+            if S_fit >= 0.01:
+                pushes = [(a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_)]
+                v = self._fit_speed(pushes, left, first)
         if v is None:
-            if first:
+            if must:
                 raise RuntimeError("push-shape demonstrator: the plan cannot finish inside the clip")
             return None
         self.v_pref = v
         push = pushes[0]  # a plan's later pushes are replanned from the state it leaves
         segs, start = _push_segments(cur, push, v, lambda: 1.0)
         self.n_pushes += 1
-        self.choices.append(dict(face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
+        self.step_pushes += 1
+        self.choices.append(dict(step=self.step, face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
                                  turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes)))
         return segs, start
 
@@ -554,7 +628,225 @@ class _SweepDemo:
             tuple(f"particle{i}" for i in range(self.n))
 
 
-_DEMOS = {"push_shape": _PushShapeDemo, "sweeping": _SweepDemo}
+# ---------------------------------------------------------------- rotation (bimanual)
+
+_PAD = 0.02  # gripper tool: pad face distance from the tool axis (tool x)
+_FINGER_BOTTOM = 0.16  # finger block bottom along the tool axis (m from the mount)
+ROT_SHOULDERS = (np.array([-0.2, 0.55, 0.45]), np.array([0.2, 0.55, 0.45]))  # the person's two shoulders
+
+
+def object_extents(parts) -> np.ndarray:
+    """Axis-aligned extents ``[[xmin, xmax], [ymin, ymax]]`` (object frame) of a rotation
+    object's primitives (boxes; capsules lying along x)."""
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for kind, pos, size in parts:
+        if kind == "box":
+            h = np.asarray(size[:2], float)
+        else:  # capsule along x
+            r, hl = size
+            h = np.array([hl + r, r])
+        lo = np.minimum(lo, np.asarray(pos[:2], float) - h)
+        hi = np.maximum(hi, np.asarray(pos[:2], float) + h)
+    return np.stack([lo, hi], 1)
+
+
+class _RotationDemo:
+    """Two hands, one gripper tool each, pinch the object from opposite faces and turn it
+    counter-clockwise about the vertical through the grasp, hold, let go and lift.  Choices per
+    episode: where along the object's long faces the pads pinch (anywhere that keeps both 50 mm
+    pads on it) and how high, how hard to squeeze (1.5-3 mm into the object, 2 mm of
+    penetration is ~20 N with these contacts), how far to turn (30-60 deg) and how fast (70-120
+    deg/s).  The person pinches across the object's narrow width; pinching its long axis (the
+    x faces, ``params["p_xfaces"]`` > 0) is supported but off: measured on 25 training scenes
+    it failed 4 (the object lags the pads, wedges between them and lifts off the table).
+    Closed loop: the grasp is planned from the object's pose when the hands appear."""
+
+    def __init__(self, m, scene, rng, t_end):
+        from dreamitate_jax.sim.tasks import rotation as ro
+
+        self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
+        self.obj = next(o for o in ro.OBJECTS if o["name"] == self.meta["object"])
+        self.qadr = m.jnt_qposadr[m.joint("object_free").id]
+        obj_body = m.body("object").id
+        self.obj_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == obj_body}
+        self.tool_geoms = [{g for g in range(m.ngeom) if m.geom(g).name.startswith(f"{gp}tool_col")}
+                           for gp in tool_geom_prefixes(scene)]
+        self.shoulders = list(ROT_SHOULDERS)
+        self.yaws, self.contacts = [], []
+        self.choices = {}
+        self.params = dict(p_xfaces=0.0, squeeze=(0.0015, 0.003), squeeze_x=(0.0015, 0.003), omega=(70.0, 120.0),
+                           omega_x=(70.0, 120.0))
+
+    def pose(self, d):
+        q = d.qpos[self.qadr:self.qadr + 7]
+        w, x, y, z = q[3:]
+        return np.array([q[0], q[1], math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+
+    def plan(self, d, t, first: bool):
+        if not first:
+            return None
+        rng = self.rng
+        cx, cy, yaw = self.pose(d)
+        ext = object_extents(self.obj["parts"])
+        half = (ext[:, 1] - ext[:, 0]) / 2
+        mid = (ext[:, 1] + ext[:, 0]) / 2
+        # which pair of faces: the object's y faces (across its narrow width), or -- when
+        # enabled -- its x faces for a box-like object short enough to span with the pads
+        axis = 1
+        P = self.params
+        if self.obj["kind"] != "capsule" and half[0] <= 0.065 and rng.uniform() < P["p_xfaces"]:
+            axis = 0
+        other = 1 - axis
+        a_obj = yaw + (math.pi / 2 if axis == 1 else 0.0)  # world angle of the squeeze axis
+        n = _dir(a_obj)
+        if n[0] < 0:  # the hand on the -x side takes the -n face (the hands do not cross)
+            n = -n
+        e = float(half[axis])
+        # where along the faces: the pads (50 mm wide) anywhere that keeps them on the object
+        slack = max(float(half[other]) - 0.02, 0.0)
+        g_off = np.zeros(2)
+        g_off[axis] = mid[axis]
+        g_off[other] = mid[other] + rng.uniform(-0.6, 0.6) * slack
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        centre = np.array([cx, cy]) + np.array([c * g_off[0] - s_ * g_off[1], s_ * g_off[0] + c * g_off[1]])
+        bottom = rng.uniform(0.004, 0.012)  # finger block bottom above the table
+        z = _FINGER_BOTTOM + bottom
+        squeeze = rng.uniform(*P["squeeze" if axis == 1 else "squeeze_x"])
+        turn = math.radians(rng.uniform(30.0, 60.0))
+        omega = math.radians(rng.uniform(*P["omega" if axis == 1 else "omega_x"]))
+        jit = lambda: float(rng.uniform(0.85, 1.15))
+        t_desc, t_close, t_hold, t_open, t_lift = 0.25 * jit(), 0.2 * jit(), 0.1, 0.15, 0.15
+        left = self.t_end - t - 0.02
+        t_turn = min(turn / omega, left - (t_desc + t_close + t_hold + t_open + t_lift))
+        if t_turn < turn / math.radians(200.0):
+            raise RuntimeError("rotation demonstrator: the turn cannot fit inside the clip")
+        open_d, grip_d = e + 0.025, e - squeeze
+        up = 0.06
+
+        def poses(theta, dist, zz):
+            nn = _dir(math.atan2(n[1], n[0]) + theta)
+            h = math.atan2(nn[1], nn[0])
+            return [(np.array([*(centre - nn * (dist + _PAD)), zz]), h),
+                    (np.array([*(centre + nn * (dist + _PAD)), zz]), h)]
+
+        segs = [
+            _Seg(t_desc, lambda s, d=None: poses(0.0, open_d, z + up * (1 - s))),
+            _Seg(t_close, lambda s, d=None: poses(0.0, open_d + (grip_d - open_d) * s, z)),
+            _Seg(t_turn, lambda s, d=None: poses(turn * s, grip_d, z)),
+            _Seg(t_hold, lambda s, d=None: poses(turn, grip_d, z)),  # let the object come to rest
+            _Seg(t_open, lambda s, d=None: poses(turn, grip_d + (open_d - grip_d) * s, z)),
+            _Seg(t_lift, lambda s, d=None: poses(turn, open_d, z + up * s)),
+        ]
+        self.choices = dict(faces="y" if axis == 1 else "x", grasp_offset_m=round(float(g_off[other] - mid[other]), 4),
+                            pad_bottom_m=round(float(bottom), 4), squeeze_m=round(float(squeeze), 4),
+                            turn_deg=round(math.degrees(turn), 1), turn_s=round(t_turn, 3))
+        return segs, poses(0.0, open_d, z + up)
+
+    def _touch(self, d, k):
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g0, g1 = int(c.geom[0]), int(c.geom[1])
+            if c.dist <= 1e-3 and ((g0 in self.tool_geoms[k] and g1 in self.obj_geoms)
+                                   or (g1 in self.tool_geoms[k] and g0 in self.obj_geoms)):
+                return True
+        return False
+
+    def observe(self, d, i):
+        self.yaws.append(float(self.pose(d)[2]))
+        self.contacts.append((self._touch(d, 0), self._touch(d, 1)))
+
+    def result(self, d, rig):
+        from dreamitate_jax.sim.tasks import rotation as ro
+
+        # the task metric on the recorded frames: yaw at frame 0, after every frame and at rest;
+        # contacts after every frame and at rest
+        yaws = np.array(self.yaws[:] + [float(self.pose(d)[2])])
+        con = np.array(self.contacts[1:] + [(self._touch(d, 0), self._touch(d, 1))])
+        met = ro.metric(yaws, con[:, 0], con[:, 1])
+        return bool(met["success"]), dict(turn_deg=float(met["turn_deg"]), kept_contact=bool(met["kept_contact"]),
+                                          choices=self.choices), (self.meta["object"],)
+
+
+# ---------------------------------------------------------------- scooping
+
+_SCOOP_SHOULDER = np.array([0.05, 0.55, 0.5])
+
+
+def _key_seg(k0, k1, dur):
+    """Segment between scoop keyframes ``(tip (3,), heading, pitch)`` (tip and pitch blended)."""
+    from dreamitate_jax.sim.tasks.scooping import scoop_pose
+
+    p0, p1 = np.asarray(k0[0], float), np.asarray(k1[0], float)
+    return _Seg(dur, lambda s, d=None: scoop_pose(p0 + s * (p1 - p0), k0[1], k0[2] + s * (k1[2] - k0[2])))
+
+
+class _ScoopDemo:
+    """One hand scoops beans from the full bowl and tips them into the empty one
+    (:func:`dreamitate_jax.sim.tasks.scooping.plan_scoop`'s keyframes): lower the blade, tilted
+    down, just inside the full bowl's wall, drag it through the pile, tilt it back and raise it,
+    carry it over the empty bowl in one smooth curve (round or over the distractors), turn the
+    wrist to tip the beans out.  Choices per episode: the drag heading (entry side; within 50 deg of the
+    direction to the empty bowl, and within the headings the robot's arm reaches,
+    ``scooping.HEADING_RANGE``, so that the demonstration is executable), the dig angle
+    (50-65 deg, easing to a quarter of it along the drag), the carry route (straight / left /
+    right, by clearance and length), which way the wrist turns to pour (110-140 deg either way),
+    the speed (+-10 %)."""
+
+    def __init__(self, m, scene, rng, t_end):
+        self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
+        self.qadr = [m.jnt_qposadr[m.joint(f"particle{i}_free").id] for i in range(int(self.meta["n_particles"]))]
+        self.shoulders = [_SCOOP_SHOULDER]
+        self.choices = {}
+        self.params = dict(dig_pitch=(50.0, 65.0), carry_pitch=-20.0, pour_roll=(110.0, 140.0), spread_deg=50.0)
+
+    def particles(self, d):
+        return np.array([d.qpos[a:a + 3] for a in self.qadr])
+
+    def plan(self, d, t, first: bool):
+        from dreamitate_jax.sim.tasks import scooping as so
+
+        if not first:
+            return None
+        rng, P = self.rng, self.params
+        full, empty = np.asarray(self.meta["full"], float), np.asarray(self.meta["empty"], float)
+        to_empty = math.atan2(*(empty - full)[::-1])
+        lo, hi = so.heading_window(to_empty, math.radians(P["spread_deg"]))
+        heading = rng.uniform(lo, hi)
+        p_dig = math.radians(rng.uniform(*P["dig_pitch"]))
+        side = 1.0 if rng.uniform() < 0.5 else -1.0  # which way the wrist turns to tip the cup
+        roll = side * math.radians(rng.uniform(*P["pour_roll"]))
+        plan = so.plan_scoop(self.meta, heading, p_dig, math.radians(P["carry_pitch"]), roll, rng=rng)
+        k = plan["keys"]
+        curve = so.bezier_path(plan["carry"])
+        T_over = so.scoop_pose(*k["over"])
+        p_c = k["tilt"][2]
+        v = rng.uniform(0.9, 1.1)
+        # lower, drag, tilt, carry, pour (s); squeezed to the motion budget if needed
+        durs = np.array([0.22, 0.42, 0.28, 0.8, 0.3]) * v
+        left = self.t_end - t - 0.05
+        if durs.sum() > left:
+            durs *= left / durs.sum()
+        segs = [_key_seg(k["above"], k["start"], float(durs[0])), _key_seg(k["start"], k["end"], float(durs[1])),
+                _key_seg(k["end"], k["tilt"], float(durs[2])),
+                _Seg(float(durs[3]), lambda s, d=None: so.scoop_pose(curve(s), heading, p_c)),
+                _Seg(float(durs[4]), lambda s, d=None: so.roll_blend(T_over, k["pour"], s))]
+        self.choices = dict(heading_deg=round(math.degrees(heading), 1),
+                            heading_from_empty_deg=round(math.degrees(_wrap(heading - to_empty)), 1),
+                            dig_pitch_deg=round(math.degrees(p_dig), 1), route=plan["route"],
+                            pour_roll_deg=round(math.degrees(roll), 1),
+                            carry_height_m=round(plan["z_carry"], 3))
+        return segs, so.scoop_pose(*k["above"])
+
+    def result(self, d, rig):
+        from dreamitate_jax.sim.tasks import scooping as so
+
+        p = self.particles(d)
+        met = so.metric(p, self.meta)
+        return bool(met["success"]), dict(n_transferred=float(met["n_transferred"]), choices=self.choices), \
+            tuple(f"particle{i}" for i in range(len(self.qadr)))
+
+
+_DEMOS = {"push_shape": _PushShapeDemo, "sweeping": _SweepDemo, "rotation": _RotationDemo, "scooping": _ScoopDemo}
 
 
 # ---------------------------------------------------------------- runner
@@ -570,6 +862,17 @@ def _make_scene(task: str, seed: int, split: str, rig: StereoRig | None):
     return TASKS[task].make_scene(scene_key(seed), split, rig=rig)
 
 
+def _pose_T(entry) -> np.ndarray:
+    """A plan pose -- ``(pos (3,), yaw)`` of a tool pointing down, or a ``(4, 4)`` matrix -- as
+    a (4, 4) world pose."""
+    if isinstance(entry, np.ndarray) and entry.shape == (4, 4):
+        return entry
+    T = np.eye(4)
+    T[:3, :3] = _tool_R(entry[1])
+    T[:3, 3] = entry[0]
+    return T
+
+
 def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig | None = None,
                       cfg: DemoConfig = DemoConfig(),
                       on_frame: Callable[[mujoco.MjModel, mujoco.MjData, int], None] | None = None,
@@ -578,7 +881,10 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
 
     ``rig``: the cameras (default paper rig; pass ``StereoRig.paper_default().crop_resize(w, h)``
     for small videos). ``model_hook(model)`` is called once on the compiled model (the
-    collector creates its renderer there); ``on_frame(model, data, i)`` at every frame."""
+    collector creates its renderer there); ``on_frame(model, data, i)`` at every frame.
+
+    ``DemoResult.T_world_tool`` is ``(T, 4, 4)`` for one tool and ``(T, K, 4, 4)`` for K tools
+    (rotation: K = 2, left then right, the order of ``scene.arms``)."""
     task = task.replace("-", "_")
     spec = task_spec(task)
     scene = _make_scene(task, seed, split, rig)
@@ -593,24 +899,42 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     mujoco.mj_forward(m, d)
     rng = np.random.default_rng([int(seed), 0x5EED])
     fps = float(cfg.fps)
-    duration = cfg.duration_s if cfg.duration_s is not None else spec.clip_duration_s
+    n_steps = int(cfg.steps)
+    if n_steps < 1 or (n_steps > 1 and task != "push_shape"):
+        raise ValueError(f"DemoConfig.steps: expected 1 (or >= 1 for push_shape), got {cfg.steps} for {task}")
+    window = spec.clip_duration_s  # one demonstration step
+    duration = cfg.duration_s if cfg.duration_s is not None else window * n_steps
     n_frames = int(round(duration * fps))
     t_end = cfg.motion_s if cfg.motion_s is not None else spec.covered_s - 0.1
     demo = _DEMOS[task](m, scene, rng, t_end)
-    tremor = _Tremor(rng, cfg.tremor_mm, cfg.tremor_deg)
-    tool_mocap = m.body_mocapid[m.body(TOOL_BODY).id]
-    hand_mocap = m.body_mocapid[m.body(HAND_BODY).id] if cfg.hand else -1
+    if n_steps > 1:
+        demo.multi_step = True
+    n_tools = len(scene.arms)
+    tremors = [_Tremor(rng, cfg.tremor_mm, cfg.tremor_deg) for _ in range(n_tools)]
+    tool_mocap = [m.body_mocapid[m.body(b).id] for b in tool_body_names(scene)]
+    hand_mocap = [m.body_mocapid[m.body(b).id] for b in hand_body_names(scene)] if cfg.hand else []
+    shoulders = getattr(demo, "shoulders", [hand_mod.SHOULDER] * n_tools)
+    parks = [PARK_POS + np.array([0.4 * k, 0.0, 0.0]) for k in range(n_tools)]
     t_appear = 1.0 / fps
 
     queue: list = []
     seg_t0 = t_appear
-    cur_pose = None  # (pos, yaw) of the plan (without tremor)
+    cur_pose = None  # the plan's pose(s) (without tremor): one entry, or a list of one per tool
     finished = False
     first = True
+    step = 0
+
+    frozen = False  # after the recording: the hand holds still while the scene settles
 
     def pose_at(t):
-        nonlocal queue, seg_t0, cur_pose, finished, first
-        if t < t_appear - 1e-9:
+        nonlocal queue, seg_t0, cur_pose, finished, first, step
+        if frozen:
+            return cur_pose
+        k = min(int((t + 1e-9) // window), n_steps - 1) if n_steps > 1 else 0
+        if k != step:  # a new demonstration step: the tool is withdrawn and comes back
+            step, queue, finished, first, cur_pose = k, [], False, True, None
+            demo.begin_step(k, k * window + t_end)
+        if t - k * window < t_appear - 1e-9:
             return None
         while True:
             if not queue and not finished:
@@ -621,13 +945,14 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
                     segs, start = r
                     if first:
                         cur_pose = start
-                    elif np.linalg.norm(np.asarray(start[0]) - cur_pose[0]) > 1e-6:
+                    elif isinstance(start, tuple) and np.linalg.norm(np.asarray(start[0]) - cur_pose[0]) > 1e-6:
                         dist = float(np.linalg.norm(np.asarray(start[0]) - cur_pose[0]))
                         segs = [_Seg(0.1 + dist / 0.45, _line(cur_pose[0], cur_pose[1], start[0], start[1]))] + segs
                     first = False
                     total = sum(sg.dur for sg in segs)
-                    if t + total > t_end and t_end > t:  # squeeze the plan into the motion budget
-                        k = max((t_end - t) / total, 0.7)
+                    t_stop = step * window + t_end  # this step's motion budget
+                    if t + total > t_stop and t_stop > t:  # squeeze the plan into the motion budget
+                        k = max((t_stop - t) / total, 0.7)
                         segs = [dataclasses.replace(sg, dur=sg.dur * k) for sg in segs]
                     queue = list(segs)
                     seg_t0 = t
@@ -636,7 +961,7 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
             seg = queue[0]
             tau = (t - seg_t0) / seg.dur
             if tau >= 1.0:
-                cur_pose = seg.fn(1.0, None) if not seg.raw else seg.fn(1.0, None)
+                cur_pose = seg.fn(1.0, None)
                 seg_t0 += seg.dur
                 queue.pop(0)
                 continue
@@ -646,39 +971,55 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
 
     def set_mocap(t):
         pz = pose_at(t)
-        if pz is None:
-            d.mocap_pos[tool_mocap] = PARK_POS
-            d.mocap_quat[tool_mocap] = [1, 0, 0, 0]
-            if hand_mocap >= 0:
-                d.mocap_pos[hand_mocap] = PARK_POS + [0.3, 0, 0]
-            return np.eye(4), False
-        dp, dyaw = tremor(t)
-        T = np.eye(4)
-        T[:3, :3] = _tool_R(pz[1] + dyaw)
-        T[:3, 3] = np.asarray(pz[0]) + dp
         q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, T[:3, :3].reshape(-1))
-        d.mocap_pos[tool_mocap] = T[:3, 3]
-        d.mocap_quat[tool_mocap] = q
-        if hand_mocap >= 0:
-            H = hand_mod.hand_pose(T)
-            mujoco.mju_mat2Quat(q, H[:3, :3].reshape(-1))
-            d.mocap_pos[hand_mocap] = H[:3, 3]
-            d.mocap_quat[hand_mocap] = q
-        return T, True
+        if pz is None:
+            for k in range(n_tools):
+                d.mocap_pos[tool_mocap[k]] = parks[k]
+                d.mocap_quat[tool_mocap[k]] = [1, 0, 0, 0]
+                if hand_mocap:
+                    d.mocap_pos[hand_mocap[k]] = parks[k] + [0.2, 0, 0]
+            return None
+        entries = pz if isinstance(pz, list) else [pz]
+        out = []
+        for k, e in enumerate(entries):
+            dp, dyaw = tremors[k](t)
+            T = _pose_T(e).copy()
+            c, s_ = math.cos(dyaw), math.sin(dyaw)
+            T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+            T[:3, 3] = T[:3, 3] + dp
+            mujoco.mju_mat2Quat(q, T[:3, :3].reshape(-1))
+            d.mocap_pos[tool_mocap[k]] = T[:3, 3]
+            d.mocap_quat[tool_mocap[k]] = q
+            if hand_mocap:
+                H = hand_mod.hand_pose(T, shoulders[k])
+                mujoco.mju_mat2Quat(q, H[:3, :3].reshape(-1))
+                d.mocap_pos[hand_mocap[k]] = H[:3, 3]
+                d.mocap_quat[hand_mocap[k]] = q
+            out.append(T)
+        return out
 
     dt = m.opt.timestep
-    poses = np.zeros((n_frames, 4, 4))
-    T_park = np.eye(4)
-    T_park[:3, 3] = PARK_POS
+    poses = np.zeros((n_frames, n_tools, 4, 4))
+    observe = getattr(demo, "observe", None)
     for i in range(n_frames):
         t_frame = i / fps
+        if n_steps > 1 and i > 0 and abs(t_frame / window - round(t_frame / window)) < 1e-9 \
+                and demo.done(d, rig):  # a step boundary with the task visibly done: stop
+            poses = poses[:i]
+            break
         while d.time < t_frame - 1e-9:
             set_mocap(d.time + dt)
             mujoco.mj_step(m, d)
-        T, visible = set_mocap(d.time)
+        Ts = set_mocap(d.time)
         mujoco.mj_forward(m, d)
-        poses[i] = T if visible else T_park
+        for k in range(n_tools):
+            if Ts is None:
+                poses[i, k] = np.eye(4)
+                poses[i, k, :3, 3] = parks[k]
+            else:
+                poses[i, k] = Ts[k]
+        if observe is not None:
+            observe(d, i)
         if on_frame is not None:
             on_frame(m, d, i)
     # let the scene come to rest (tool held still) before scoring, so a still-moving object
@@ -686,8 +1027,11 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     t_stop = d.time + 0.5
     queue.clear()
     finished = True
+    frozen = True
     while d.time < t_stop:
         set_mocap(d.time + dt)
         mujoco.mj_step(m, d)
     success, metrics, objects = demo.result(d, rig)
-    return DemoResult(poses, bool(success), metrics, objects, n_frames, fps, scene)
+    if n_tools == 1:
+        poses = poses[:, 0]
+    return DemoResult(poses, bool(success), metrics, objects, len(poses), fps, scene)

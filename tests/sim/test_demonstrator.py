@@ -1,5 +1,8 @@
 """Human-like demonstrator: minimum-jerk profile, stable push faces, arm-free demo scenes, the
-skin-coloured hand (OpenCV YCrCb), and scripted demonstrations that succeed in C MuJoCo."""
+skin-coloured hand (OpenCV YCrCb), and demonstrations of all four tasks that succeed in C
+MuJoCo (checked with the tasks' metrics on states recorded here), are deterministic per seed,
+finish inside the clip and keep the tools above the table (rotation: both tools in contact while
+the object turns; scooping: the scooper never cuts through the bowls or distractors)."""
 
 import math
 
@@ -11,8 +14,11 @@ import pytest
 from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.data.clips import task_spec
 from dreamitate_jax.sim import demonstrator as dm
-from dreamitate_jax.sim import hand, render
+from dreamitate_jax.sim import execute as ex
+from dreamitate_jax.sim import hand, render, tools
 from dreamitate_jax.sim.tasks import push_shape as ps
+from dreamitate_jax.sim.tasks import rotation as ro
+from dreamitate_jax.sim.tasks import scooping as so
 from dreamitate_jax.sim.tasks import sweeping as sw
 
 
@@ -47,8 +53,14 @@ def test_demo_scene_has_no_arm_and_a_mocap_tool():
     assert m.nu == 0 and m.nmocap == 2
     assert all(m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE for j in range(m.njnt))  # only the shape's free joint
     assert m.body_mocapid[m.body("demo_tool").id] >= 0
-    with pytest.raises(ValueError, match="no demonstrator"):
-        dm.run_demonstration("scooping", 0)
+    with pytest.raises(ValueError, match="unknown task"):
+        dm.run_demonstration("juggling", 0)
+    # bimanual rotation: two tools, two hands, no arm
+    sc = ro.make_scene(dm.scene_key(3), "train")
+    m = mujoco.MjModel.from_xml_string(dm.demo_scene_xml(sc))
+    assert m.nu == 0 and m.nmocap == 4 and m.njnt == 1
+    assert dm.tool_body_names(sc) == ("demo_tool_left", "demo_tool_right")
+    assert m.geom("demo_left_tool_col0").id != m.geom("demo_right_tool_col0").id
 
 
 def test_hand_is_skin_coloured_in_rendered_frames():
@@ -83,16 +95,24 @@ def test_hand_is_skin_coloured_in_rendered_frames():
 
 def _check_smooth_and_in_clip(task, res):
     spec = task_spec(task)
-    p = res.T_world_tool[1:, :3, 3]  # frame 0: tool parked out of view
-    v = np.linalg.norm(np.diff(p, axis=0), axis=1) * res.fps
-    assert v.max() < 0.8  # m/s: a quick hand, no jumps (a teleport of 5 cm between frames is 1.5 m/s)
-    # still after the clip's covered time (the motion is inside what the video model sees)
-    # (only tremor is left: the tool stays within 3 mm of where it stopped)
+    T = res.T_world_tool if res.T_world_tool.ndim == 4 else res.T_world_tool[:, None]
     k = int(math.ceil((spec.covered_s - 0.1) * res.fps))  # the demonstrator's motion budget
-    rest = p[k - 1:]
-    assert len(rest) >= 2
-    assert np.abs(rest - rest.mean(0)).max() < 0.003, rest
-    assert np.allclose(res.T_world_tool[0, :3, 3], dm.PARK_POS)
+    for j in range(T.shape[1]):
+        p = T[1:, j, :3, 3]  # frame 0: tool parked out of view
+        v = np.linalg.norm(np.diff(p, axis=0), axis=1) * res.fps
+        assert v.max() < 0.8  # m/s: a quick hand, no jumps (a teleport of 5 cm between frames is 1.5 m/s)
+        # still after the clip's covered time (the motion is inside what the video model sees)
+        # (only tremor is left: the tool stays within 3 mm of where it stopped)
+        rest = p[k - 1:]
+        assert len(rest) >= 2
+        assert np.abs(rest - rest.mean(0)).max() < 0.003, rest
+        assert np.allclose(T[0, j, :3, 3], dm.PARK_POS + [0.4 * j, 0, 0])
+    # every tool point stays above the table (the tools' lowest points, tool frame)
+    for j, mnt in enumerate(res.scene.arms):
+        pts = np.c_[np.asarray(tools.tool_spec(mnt.tool).tip_points), np.ones(len(tools.tool_spec(mnt.tool).tip_points))]
+        z = np.einsum("tij,kj->tki", T[1:, j], pts)[..., 2]
+        assert z.min() > 0.001, (mnt.tool, z.min())
+        assert T[1:, j, 2, 3].min() > 0.03  # and the mount (the hand holds the shaft above it)
 
 
 @pytest.mark.parametrize("seed", [1, 7])
@@ -123,3 +143,108 @@ def test_convex_hull_matches_scipy():
         assert area > 0  # counter-clockwise
         np.testing.assert_allclose(area, ref.volume, rtol=1e-9)
         assert sorted(map(tuple, np.round(ours, 9))) == sorted(map(tuple, np.round(pts[ref.vertices], 9)))
+
+
+def _recorder(names_a, names_b):
+    """on_frame hook recording, per frame, the object yaw and each tool's contact with it, with
+    execute.contact_c (an implementation independent of the demonstrator's own check)."""
+    rec = dict(yaw=[], contact=[])
+
+    def on_frame(m, d, i):
+        adr = m.jnt_qposadr[m.joint("object_free").id]
+        rec["yaw"].append(float(ps.yaw_from_quat(d.qpos[adr + 3:adr + 7])))
+        obj = [g for g in range(m.ngeom) if m.geom(g).name.startswith("object")]
+        rec["contact"].append([ex.contact_c(m, d, [m.geom(n).id], obj) for n in names_a + names_b])
+
+    return rec, on_frame
+
+
+@pytest.mark.parametrize("seed,split", [(0, "train"), (5, "test")])
+def test_rotation_demonstration_turns_with_both_tools_in_contact(seed, split):
+    rec, on_frame = _recorder(["demo_left_tool_col0"], ["demo_right_tool_col0"])
+    res = dm.run_demonstration("rotation", seed, split, on_frame=on_frame)
+    assert res.success, res.metrics
+    assert res.T_world_tool.shape == (res.n_frames, 2, 4, 4)
+    yaw = np.array(rec["yaw"])
+    con = np.array(rec["contact"])
+    met = ro.metric(yaw, con[1:, 0], con[1:, 1])  # the task's metric on the recorded frames
+    assert bool(met["success"]) and bool(met["kept_contact"]) and float(met["turn_deg"]) >= ro.MIN_TURN_DEG
+    assert con.all(axis=1).sum() >= 5  # both pads on the object for a real stretch of frames
+    # the object turned with the pads: its turn matches the tools' turn (yaw of tool x)
+    tx = res.T_world_tool[1:, 0, :2, 0]
+    tool_turn = np.degrees(np.ptp(np.unwrap(np.arctan2(tx[:, 1], tx[:, 0]))))
+    assert abs(float(met["turn_deg"]) - tool_turn) < 6.0, (float(met["turn_deg"]), tool_turn)
+    assert 30.0 - 1.0 <= tool_turn <= 60.0 + 1.0
+    _check_smooth_and_in_clip("rotation", res)
+
+
+def test_demonstrations_are_deterministic_per_seed():
+    a = dm.run_demonstration("rotation", 4, "train")
+    b = dm.run_demonstration("rotation", 4, "train")
+    np.testing.assert_array_equal(a.T_world_tool, b.T_world_tool)
+    assert a.metrics == b.metrics
+    c = dm.run_demonstration("rotation", 6, "train")
+    assert not np.array_equal(a.T_world_tool, c.T_world_tool)
+
+
+def _static_geoms(m):
+    return [g for g in range(m.ngeom) if m.geom(g).name.startswith(("bowl_", "distractor"))]
+
+
+@pytest.mark.parametrize("seed,split", [(1, "train"), (2, "test")])
+def test_scooping_demonstration_pours_beans_into_the_empty_bowl(seed, split):
+    state = {}
+
+    def on_frame(m, d, i):
+        if "tool" not in state:
+            state["tool"] = [g for g in range(m.ngeom) if m.geom(g).name.startswith("demo_tool_col")]
+            state["static"] = _static_geoms(m)
+            state["adr"] = [m.jnt_qposadr[m.joint(f"particle{k}_free").id] for k in range(so.N_PARTICLES)]
+            state["min_d"] = np.inf
+        fromto = np.zeros(6)
+        for g1 in state["tool"]:  # the scooper never cuts into a bowl or a distractor
+            for g2 in state["static"]:
+                state["min_d"] = min(state["min_d"], mujoco.mj_geomDistance(m, d, g1, g2, 0.01, fromto))
+        state["p"] = np.array([d.qpos[a:a + 3] for a in state["adr"]])
+
+    res = dm.run_demonstration("scooping", seed, split, on_frame=on_frame)
+    assert res.success, res.metrics
+    meta = res.scene.meta
+    p = state["p"]  # the beans at the last frame, checked with plain geometry
+    r = np.linalg.norm(p[:, :2] - meta["empty"], axis=1)
+    inside = (r < meta["r_empty"]) & (p[:, 2] < meta["h_empty"] + 0.006 + so.PARTICLE_R)
+    assert inside.sum() >= 1 and inside.sum() == int(so.metric(p, meta)["n_transferred"])
+    assert state["min_d"] > -0.001, state["min_d"]
+    assert res.metrics["choices"]["route"] in so.ROUTES
+    lo, hi = so.HEADING_RANGE
+    assert lo - 1e-9 <= math.radians(res.metrics["choices"]["heading_deg"]) <= hi + 1e-9
+    _check_smooth_and_in_clip("scooping", res)
+
+
+def test_multi_step_push_shape_episode():
+    """steps=3: each 2-s window starts with the tool out of view and ends with it still; the
+    shape, left short of the target by the first step (IoU 0.24 with one step on this scene),
+    reaches it in the second; the recording stops at that window's end."""
+    state = {}
+
+    def on_frame(m, d, i):
+        adr = m.jnt_qposadr[m.joint("shape_free").id]
+        state["pose"] = np.asarray(ps.object_pose(d.qpos[adr:adr + 7]))
+
+    one = dm.run_demonstration("push_shape", 0, "train")
+    res = dm.run_demonstration("push_shape", 0, "train", cfg=dm.DemoConfig(steps=3), on_frame=on_frame)
+    assert not one.success and res.success, (one.metrics, res.metrics)
+    w = int(round(task_spec("push_shape").clip_duration_s * res.fps))
+    assert res.n_frames % w == 0 and res.n_frames // w == 2 == len({c["step"] for c in res.metrics["choices"]})
+    meta = res.scene.meta
+    met = ps.metric(np.asarray(meta["boxes"], np.float32), state["pose"].astype(np.float32),
+                    np.asarray(meta["target"], np.float32), int(meta["symmetry"]), res.scene.rig)
+    assert float(met["iou"]) >= dm.PUSH_SUCCESS_IOU and float(met["rot_err_deg"]) <= dm.PUSH_SUCCESS_ROT_DEG
+    k_end = int(math.ceil((task_spec("push_shape").covered_s - 0.1) * res.fps))
+    for k in range(res.n_frames // w):
+        win = res.T_world_tool[k * w:(k + 1) * w]
+        assert np.allclose(win[0, :3, 3], dm.PARK_POS)  # a clip's frame 0: the scene alone
+        p = win[1:, :3, 3]
+        assert np.linalg.norm(np.diff(p, axis=0), axis=1).max() * res.fps < 0.8
+        rest = p[k_end - 1:]
+        assert np.abs(rest - rest.mean(0)).max() < 0.003

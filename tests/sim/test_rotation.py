@@ -1,4 +1,6 @@
-"""Rotation: object sets, metric, scripted bimanual turn succeeds; without squeezing it fails."""
+"""Rotation: object sets, metric; the scripted bimanual turn succeeds through the two xArm 7s,
+the same grasp turned clockwise fails, and turning with one hand (the other pad short of the
+object) fails the both-in-contact criterion."""
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +35,7 @@ def test_metric():
     assert abs(float(r["turn_deg"]) - 30.0) < 1e-4  # across the +-180 deg wrap
 
 
-def test_expert_turns_box_and_no_squeeze_fails():
+def test_expert_turns_and_perturbed_experts_fail():
     sc = ro.make_scene(jax.random.PRNGKey(2), "train")
     m = sc.compile()
     h = ex.arm_handles(m, sc)
@@ -50,6 +52,10 @@ def test_expert_turns_box_and_no_squeeze_fails():
         return ro.metric(jnp.asarray(yaws), jnp.asarray(pr[:, 0]), jnp.asarray(pr[:, 1]))
 
     good = run(ro.expert_trajectory(sc.meta))
-    assert bool(good["success"]) and float(good["turn_deg"]) > 35
-    bad = run(ro.expert_trajectory(sc.meta, squeeze=-0.015))  # pads stop 15 mm short of the object
-    assert not bool(bad["success"]) and not bool(bad["kept_contact"])
+    assert bool(good["success"]) and abs(float(good["turn_deg"]) - 45.0) < 5.0  # the object follows the pads
+    # clockwise: the same grasp, the turn the wrong way (fails by ~70 deg of margin)
+    cw = run(ro.expert_trajectory(sc.meta, turn_deg=-45.0))
+    assert not bool(cw["success"]) and float(cw["turn_deg"]) < -30.0 and bool(cw["kept_contact"])
+    # one hand: the right pad stops 30 mm short of the object, the left pushes and turns alone
+    one = run(ro.expert_trajectory(sc.meta, squeeze_right=-0.03))
+    assert not bool(one["success"]) and not bool(one["kept_contact"])

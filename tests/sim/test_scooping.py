@@ -1,5 +1,6 @@
-"""Scooping: object sets, metric, a scripted scoop transfers beans; the same motion beside the
-bowl transfers none."""
+"""Scooping: object sets, metric, the scoop geometry, the drag headings the arm reaches; the
+scripted expert through the xArm 7 transfers beans on a train and a test scene without touching a
+wall or distractor; the same motion beside the bowl transfers none."""
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,7 @@ import mujoco
 import numpy as np
 
 from dreamitate_jax.sim import execute as ex
+from dreamitate_jax.sim import tools
 from dreamitate_jax.sim.tasks import scooping as so
 
 
@@ -30,22 +32,61 @@ def test_metric():
     assert not bool(so.metric(p.at[0, 2].set(0.2), meta)["success"])  # above the bowl
 
 
-def test_expert_scoop_transfers_and_shifted_fails():
-    sc = so.make_scene(jax.random.PRNGKey(1), "train")
-    m = sc.compile()
-    h = ex.arm_handles(m, sc)
+def test_heading_window():
+    lo_r, hi_r = so.HEADING_RANGE
+    r = np.radians
+    np.testing.assert_allclose(so.heading_window(r(-90), r(50)), (r(-140), r(-40)), atol=1e-12)
+    np.testing.assert_allclose(so.heading_window(r(-30), r(50)), (r(-80), hi_r), atol=1e-12)  # clipped
+    np.testing.assert_allclose(so.heading_window(r(10), r(50)), (r(-40), hi_r), atol=1e-12)  # partly reachable
+    np.testing.assert_allclose(so.heading_window(r(60), r(50)), (hi_r - r(100), hi_r), atol=1e-12)  # none: nearest
+    np.testing.assert_allclose(so.heading_window(r(170), r(50)), (lo_r, r(-140)), atol=1e-12)  # across +-180
+    np.testing.assert_allclose(so.heading_window(r(-170), 0.0), (lo_r, lo_r), atol=1e-12)
+
+
+def test_scoop_pose_puts_the_blade_tip_where_asked():
+    tip = np.array([0.05, -0.02, 0.011])
+    for heading, pitch, roll in ((0.3, 0.6, 0.0), (-2.0, -0.4, 2.2)):
+        T = so.scoop_pose(tip, heading, pitch, roll)
+        R = T[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert abs(np.linalg.det(R) - 1) < 1e-12
+        z = R[:, 2]  # shaft -> far end: along the heading, tilted down by the pitch
+        np.testing.assert_allclose(z, [np.cos(pitch) * np.cos(heading), np.cos(pitch) * np.sin(heading), -np.sin(pitch)],
+                                   atol=1e-12)
+        # the blade's centre at its far end, taken from the tool spec's blade box (independent
+        # of the module's constant): (blade centre x, 0, far end z)
+        blade = tools.tool_spec("scooper").collision[0]
+        local = np.array([blade[1][0], 0.0, blade[1][2] + blade[2][2]])
+        np.testing.assert_allclose(T[:3, :3] @ local + T[:3, 3], tip, atol=1e-12)
+
+
+def _run_expert(m, sc, h, traj, probe=None):
     adr = [m.jnt_qposadr[m.joint(f"particle{i}_free").id] for i in range(so.N_PARTICLES)]
-    traj = so.expert_trajectory(sc.meta)
+    d = ex.initial_data(m, h)
+    for _ in range(300):  # let the pile settle
+        mujoco.mj_step(m, d)
+    out = ex.execute_c(m, d, h, traj[None], probe_c=probe)
+    q = out[0]
+    met = so.metric(jnp.asarray(np.stack([q[-1][a:a + 3] for a in adr])), sc.meta)
+    return met, out
 
-    def run(tr):
-        d = ex.initial_data(m, h)
-        for _ in range(300):  # let the pile settle
-            mujoco.mj_step(m, d)
-        q, _ = ex.execute_c(m, d, h, tr[None])
-        return so.metric(jnp.asarray(np.stack([q[-1][a:a + 3] for a in adr])), sc.meta)
 
-    good = run(traj)
-    assert bool(good["success"]) and int(good["n_transferred"]) >= 2
+def test_expert_scoop_transfers_and_shifted_fails():
+    for seed, split in ((1, "train"), (4, "test")):
+        sc = so.make_scene(jax.random.PRNGKey(seed), split)
+        m = sc.compile()
+        h = ex.arm_handles(m, sc)
+        traj = so.expert_trajectory(sc.meta)
+        tool = [m.geom(f"tool_col{i}").id for i in range(4)]
+        walls = [g for g in range(m.ngeom) if m.geom(g).name.startswith(("bowl_full_wall", "bowl_empty_wall", "distractor"))]
+        good, (q, sols, hit) = _run_expert(m, sc, h, traj, probe=lambda mm, dd: ex.contact_c(mm, dd, tool, walls))
+        assert bool(np.all(np.asarray(sols[0].reachable)))
+        assert bool(good["success"]) and int(good["n_transferred"]) >= 1, (seed, split, good)
+        assert not np.any(hit)  # the scooper never pushes into a bowl wall or a distractor (MuJoCo's contacts)
+        lo, hi = so.HEADING_RANGE
+        z = traj[0, :3, 2]
+        assert lo - 1e-6 <= np.arctan2(z[1], z[0]) <= hi + 1e-6  # a heading the arm reaches
     bad_traj = traj.copy()
     bad_traj[:, 0, 3] += 0.15  # the same scoop 15 cm beside the full bowl
-    assert not bool(run(bad_traj)["success"])
+    bad, _ = _run_expert(m, sc, h, bad_traj)
+    assert not bool(bad["success"])

@@ -119,10 +119,13 @@ def _tool_pose(p_xy, z, x_dir):
     return T
 
 
-def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squeeze: float = 0.008):
+def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squeeze: float = 0.008,
+                      squeeze_right: float | None = None):
     """Scripted bimanual rotation ``(2, T, 4, 4)`` (left, right): both grippers come down on
     either side of the object along its y axis, squeeze it between their pads, carry it round
-    ``turn_deg`` CCW about its centre, let go and lift."""
+    ``turn_deg`` CCW (negative: clockwise) about its centre, let go and lift.  ``squeeze``:
+    how far (m) each pad's target lies inside the object's face (the arms' servos give);
+    ``squeeze_right``: the right pad's, if different (negative: it stops short of the face)."""
     x, y, yaw = meta["start"]
     c = np.array([x, y])
     n = np.array([-math.sin(yaw), math.cos(yaw)])  # object +-y in the world, pointing to +x:
@@ -137,8 +140,8 @@ def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squee
         cth, sth = math.cos(theta), math.sin(theta)
         nn = np.array([cth * n[0] - sth * n[1], sth * n[0] + cth * n[1]])
         # left arm on the -n side, its pad (+x) facing +n; right on +n, its pad (-x) facing -n
-        L = _tool_pose(c - nn * (dist + pad), zz, nn)
-        R = _tool_pose(c + nn * (dist + pad), zz, nn)
+        L = _tool_pose(c - nn * (dist[0] + pad), zz, nn)
+        R = _tool_pose(c + nn * (dist[1] + pad), zz, nn)
         return L, R
 
     def seg(f, sec):
@@ -146,8 +149,9 @@ def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squee
         for i in range(k):
             out.append(f((i + 1) / k))
 
-    open_d = hy + 0.03
-    grip_d = hy - squeeze
+    sq_r = squeeze if squeeze_right is None else squeeze_right
+    open_d = np.array([hy + 0.03, max(hy + 0.03, hy - sq_r)])
+    grip_d = np.array([hy - squeeze, hy - sq_r])
     seg(lambda a: poses(0.0, open_d, z + 0.1), 1.0)
     seg(lambda a: poses(0.0, open_d, z + 0.1 * (1 - a)), 1.0)
     seg(lambda a: poses(0.0, open_d + (grip_d - open_d) * a, z), 1.0)
