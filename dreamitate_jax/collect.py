@@ -70,9 +70,15 @@ def _rig(size):
 
 
 def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed: int = 0, fps: float = 30.0,
-                size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, hand: bool = True) -> dict:
+                size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, hand: bool = True,
+                target_overlay: bool = True) -> dict:
     """Record episode ``index`` into ``out/ep_<index>`` (skipped if it exists). Returns a summary
-    dict(index, path, success, attempts, seed, seconds, skipped)."""
+    dict(index, path, success, attempts, seed, seconds, skipped).
+
+    push-shape: with ``target_overlay`` (default, the paper's Appendix C) the object's final
+    pose is blended as a grey mask into every frame of both views
+    (:func:`dreamitate_jax.sim.tasks.push_shape.target_overlay`) -- how the model learns where
+    the goal is; ``extra.target_overlay`` records the pose."""
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     from dreamitate_jax.data.episode import EpisodeWriter, make_tool_poses
     from dreamitate_jax.sim import demonstrator as dm
@@ -101,16 +107,20 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
     if chosen is None:
         raise RuntimeError(f"{path}: no demonstration after {max_attempts} attempts ({err})")
     attempt, eseed = chosen
+    overlay = task == "push_shape" and target_overlay
     with EpisodeWriter(path, rig, fps) as writer:
-        state = {}
+        state, held = {}, []
 
         def hook(m):
             state["r"] = render.Renderer(m, w, h)
 
         def on_frame(m, d, i):
             r = state["r"]
-            writer.add(r.render(d, "cam1", depth=False, seg=False)["rgb"],
-                       r.render(d, "cam2", depth=False, seg=False)["rgb"])
+            pair = (r.render(d, "cam1", depth=False, seg=False)["rgb"], r.render(d, "cam2", depth=False, seg=False)["rgb"])
+            if overlay:  # the goal is known only at the end: hold the (small) frames until then
+                held.append(pair)
+            else:
+                writer.add(*pair)
 
         try:
             res = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg, on_frame=on_frame, model_hook=hook)
@@ -119,6 +129,14 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
                 state["r"].close()
         if res.success != probe.success or not np.array_equal(res.T_world_tool, probe.T_world_tool):
             raise RuntimeError(f"{path}: the rendered rerun of seed {eseed} differs from its dry run")
+        if overlay:
+            from dreamitate_jax.sim.tasks import push_shape as ps
+
+            goal = res.metrics["final_pose"]
+            boxes = res.scene.meta["boxes"]
+            f1 = ps.target_overlay(np.stack([a for a, _ in held]), boxes, goal, rig, 1)
+            f2 = ps.target_overlay(np.stack([b for _, b in held]), boxes, goal, rig, 2)
+            writer.add_many(f1, f2)
         names = [mnt.tool for mnt in res.scene.arms]  # rotation: gripper_left, gripper_right
         tool = names[0] if len(names) == 1 else names
         poses = make_tool_poses(names, res.T_world_tool, rig)
@@ -127,6 +145,9 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
                      tool=tool, tool_visible_from_frame=1,
                      metrics={k: v for k, v in res.metrics.items() if k != "choices"},
                      choices=res.metrics.get("choices"))
+        if overlay:
+            extra["target_overlay"] = dict(pose=[float(v) for v in res.metrics["final_pose"]],
+                                           alpha=ps.TARGET_ALPHA, grey=ps.TARGET_GREY, source="final object pose")
         writer.commit(task=task, objects=list(res.objects), seed=eseed, success=res.success,
                       tool_poses=poses, extra=json.loads(json.dumps(extra, default=float)))
     return dict(index=index, path=str(path), skipped=False, success=res.success, attempts=attempt + 1,
@@ -139,7 +160,7 @@ def _worker(args):
 
 def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: int = 0, workers: int | None = None,
             fps: float = 30.0, size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, progress: bool = True,
-            hand: bool = True) -> list[dict]:
+            hand: bool = True, target_overlay: bool = True) -> list[dict]:
     """Record episodes ``0 .. episodes - 1`` of ``task`` / ``split`` into ``out`` (see the module
     docstring). ``workers``: processes (default: the cores; 0 or 1 runs in this process).
     Returns the per-episode summaries (sorted by index)."""
@@ -165,7 +186,7 @@ def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: 
     done = [dict(index=i, path=str(out / episode_name(i)), skipped=True, success=None, attempts=0, seed=None,
                  seconds=0.0) for i in range(int(episodes)) if i not in set(todo)]
     jobs = [dict(task=task, split=split, index=i, out=str(out), seed=seed, fps=fps, size=size,
-                 max_attempts=max_attempts, hand=hand) for i in todo]
+                 max_attempts=max_attempts, hand=hand, target_overlay=target_overlay) for i in todo]
     n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
     n_workers = max(1, min(n_workers, len(jobs))) if jobs else 1
     bar = None
@@ -208,6 +229,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--size", default="1280x720", help="frame size WxH (default 1280x720; e.g. 384x224 for quick runs)")
     p.add_argument("--max-attempts", type=int, default=10)
     p.add_argument("--no-hand", action="store_true", help="render without the hand and forearm")
+    p.add_argument("--no-target-overlay", action="store_true",
+                   help="push-shape: do not blend the final object pose as a grey target mask into the videos")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     task = a.task.replace("-", "_")
@@ -217,7 +240,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--task: unknown task {a.task!r}; expected one of {sorted(PAPER_SIZES)}")
         n = PAPER_SIZES[task] if a.paper_size else a.episodes
         res = collect(task, a.split, n, a.out, seed=a.seed, workers=a.workers, fps=a.fps, size=size,
-                      max_attempts=a.max_attempts, progress=not a.no_progress, hand=not a.no_hand)
+                      max_attempts=a.max_attempts, progress=not a.no_progress, hand=not a.no_hand,
+                      target_overlay=not a.no_target_overlay)
     except ValueError as e:
         print(f"dreamitate collect: error: {e}", file=sys.stderr)
         return 2

@@ -490,7 +490,7 @@ class _PushShapeDemo:
         ok = iou >= PUSH_SUCCESS_IOU and rot <= PUSH_SUCCESS_ROT_DEG
         return ok, dict(iou=iou, rot_err_deg=rot, n_pushes=self.n_pushes,
                         pos_err_m=float(np.linalg.norm(pose[:2] - np.asarray(self.meta["target"])[:2])),
-                        choices=self.choices), (self.meta["shape"],)
+                        final_pose=[float(v) for v in pose], choices=self.choices), (self.meta["shape"],)
 
 
 PUSH_SUCCESS_IOU = 0.8  # a push-shape demonstration succeeds with IoU >= 0.8 and yaw error <= 10 deg

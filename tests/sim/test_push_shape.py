@@ -90,3 +90,38 @@ def test_expert_push_succeeds_and_perturbed_fails():
     assert good["iou"] > 0.6 and good["rot_err_deg"] < 20
     assert bad["iou"] < 0.35 and bad["iou"] < good["iou"] - 0.3
     assert float(start["iou"]) < 0.35
+
+
+def test_target_overlay_blends_grey_inside_the_opencv_hull():
+    """The goal overlay: 50 % grey exactly where the square's box projects (reference: OpenCV's
+    convex hull fill of the 8 projected corners -- a single box is convex), untouched elsewhere."""
+    import cv2
+
+    from dreamitate_jax.camera import StereoRig
+
+    rig = StereoRig.paper_default().crop_resize(384, 224)
+    boxes = ps.shape_boxes("square")
+    pose = np.array([0.03, -0.02, 0.4])
+    img = np.full((2, 224, 384, 3), 40, np.uint8)  # a 2-frame "video"
+    for view in (1, 2):
+        out = ps.target_overlay(img, boxes, pose, rig, view)
+        L, W = boxes[0, 2], boxes[0, 3]
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        pts = np.array([[pose[0] + c * x - s * y, pose[1] + s * x + c * y, z]
+                        for x in (-L / 2 + boxes[0, 0], L / 2 + boxes[0, 0]) for y in (-W / 2 + boxes[0, 1], W / 2 + boxes[0, 1])
+                        for z in (0.0, ps.THICKNESS)])
+        uv = np.asarray(rig.project(pts, view), np.float32)
+        hull = cv2.convexHull(uv)
+        got = out[0, ..., 0] != 40
+        # signed distance of every pixel centre to the hull (OpenCV), > 0 inside
+        vv, uu = np.mgrid[0:224, 0:384]
+        near = np.abs(uv[:, 1].mean() - vv) + np.abs(uv[:, 0].mean() - uu) < 60
+        for v_, u_ in zip(vv[near], uu[near]):
+            d = cv2.pointPolygonTest(hull, (float(u_), float(v_)), True)
+            if abs(d) > 0.5:  # away from the edge the two must agree exactly
+                assert got[v_, u_] == (d > 0), (view, u_, v_, d)
+        assert got.sum() > 300 and not got[~near].any()
+        assert np.all(out[:, got] == 84)  # round(0.5 * 40 + 0.5 * 128)
+        np.testing.assert_array_equal(out[1], out[0])
+    with pytest.raises(ValueError, match="must be uint8"):
+        ps.target_overlay(img[0, :100], boxes, pose, rig, 1)

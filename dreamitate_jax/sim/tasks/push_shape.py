@@ -29,7 +29,7 @@ from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.sim import scenes
 
 __all__ = ["LETTERS", "TEST_SHAPES", "TRAIN_SHAPES", "MAX_BOXES", "THICKNESS", "shape_boxes",
-           "symmetry_order", "make_scene", "silhouette", "iou", "yaw_from_quat", "object_pose",
+           "symmetry_order", "make_scene", "silhouette", "target_overlay", "iou", "yaw_from_quat", "object_pose",
            "metric", "best_of", "expert_trajectory", "UR5E_BASE", "TOOL_DOWN"]
 
 CELL = 0.02  # m per glyph grid unit
@@ -83,7 +83,9 @@ POLYGONS = {  # boxes (cx, cy, length, width, angle) in metres / rad
 TRAIN_SHAPES = tuple(LETTERS)
 TEST_SHAPES = tuple(DIGITS) + tuple(POLYGONS)
 
-_FOAM = [(0.9, 0.2, 0.2), (0.2, 0.5, 0.95), (0.95, 0.6, 0.1), (0.2, 0.8, 0.3), (0.85, 0.85, 0.85),
+# foam colours; none within the tracker's hue tolerance of a tool colour (an orange foam was mistaken for
+# the yellow pusher, so it became brown)
+_FOAM = [(0.9, 0.2, 0.2), (0.2, 0.5, 0.95), (0.55, 0.35, 0.2), (0.2, 0.8, 0.3), (0.85, 0.85, 0.85),
          (0.6, 0.3, 0.8), (0.95, 0.45, 0.6), (0.3, 0.85, 0.85)]
 
 
@@ -246,6 +248,28 @@ def silhouette(boxes, pose, rig: StereoRig, view: int = 1, stride: int = 4, thic
     # one face at a time: memory O(h w) per trial, so thousands of trials can be vmapped
     mask, _ = jax.lax.scan(add_face, jnp.zeros((h, w), bool), (faces, valid))
     return mask.astype(jnp.float32)
+
+
+TARGET_ALPHA = 0.5  # the target overlay: 50 % grey (the paper's "gray overlay", Fig. 6)
+TARGET_GREY = 128.0
+
+
+def target_overlay(images, boxes, pose, rig: StereoRig, view: int, alpha: float = TARGET_ALPHA,
+                   grey: float = TARGET_GREY) -> np.ndarray:
+    """The paper's push-shape goal encoding (Appendix C: "the final position of the object is
+    used as a mask and blended with the entire video"): the shape's silhouette at ``pose`` (x, y,
+    yaw) in camera ``view`` of ``rig`` blended ``alpha`` with ``grey`` into ``images (..., H, W,
+    3) uint8`` (one image or a video; H, W = the rig's). Demonstrations are blended with their
+    final object pose; a policy's observation with the trial's target pose."""
+    images = np.asarray(images)
+    intr = rig.intrinsics(view)
+    if images.shape[-3:-1] != (intr.height, intr.width) or images.dtype != np.uint8:
+        raise ValueError(f"target_overlay: images {images.shape} {images.dtype} must be uint8 "
+                         f"(..., {intr.height}, {intr.width}, 3) for view {view}")
+    m = np.asarray(silhouette(boxes, np.asarray(pose, np.float32), rig, view, stride=1)) > 0.5
+    out = images.astype(np.float32)
+    out[..., m, :] = (1.0 - alpha) * out[..., m, :] + alpha * grey
+    return np.round(out).astype(np.uint8)
 
 
 def iou(mask_a, mask_b):
