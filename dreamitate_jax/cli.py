@@ -30,13 +30,26 @@ def _cmd_rig(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(out_dir=args.out, seed=args.seed)
+    return run_demo(out_dir=args.out, seed=args.seed, checkpoint=args.checkpoint, trials=args.trials,
+                    samples=args.samples, chunks=args.chunks, steps=args.steps)
+
+
+def _cmd_track(args) -> int:
+    from .realrig import parse_rgb, track_video
+
+    doc = track_video(args.video, args.rig, args.mesh, args.units, args.out, tool_rgb=parse_rgb(args.tool_rgb),
+                      base_extrinsic=args.base_extrinsic)
+    frames = "robot base and camera 1" if "T_base_tool" in doc else "camera 1"
+    print(f"wrote {args.out} and its .json: {doc['frames']} tool poses at {doc['fps']:g} fps in {frames}, "
+          f"{doc['n_valid']} valid")
+    return 0
 
 
 def _cmd_generate(args) -> int:
     from .realrig import generate_from_images, parse_size
 
-    info = generate_from_images(args.cam1, args.cam2, args.rig, args.checkpoint, args.out, size=parse_size(args.size),
+    info = generate_from_images(args.cam1, args.cam2, args.rig, args.checkpoint, args.out,
+                                size=parse_size(args.size) if args.size else None,
                                 steps=args.steps, guidance=args.guidance, seed=args.seed, fps=args.fps,
                                 motion_bucket_id=args.motion_bucket_id)
     print(f"wrote {args.out} ({info['num_frames']} frames: camera 1 then camera 2 from frame {info['split']}), "
@@ -48,22 +61,43 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dreamitate", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="run the end-to-end pipeline that exists on an embedded default (CPU, minutes)")
+    d = sub.add_parser("demo", help="the whole loop on a few held-out push-shape scenes with the shipped small "
+                                    "model (CPU, minutes)")
     d.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
+    d.add_argument("--checkpoint", default=None, help="model folder (default: assets/checkpoints/push_shape_small)")
+    d.add_argument("--trials", type=int, default=2, help="held-out test scenes")
+    d.add_argument("--samples", type=int, default=1, help="rollouts per scene (the paper scores the best of 4; 1 keeps a CPU run short)")
+    d.add_argument("--chunks", type=int, default=1, help="executed plans per rollout (re-planning in between)")
+    d.add_argument("--steps", type=int, default=None, help="sampler steps (default: the checkpoint's)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(fn=_cmd_demo)
+
+    t = sub.add_parser("track", help="track the tool through a packed stereo video (real rig)")
+    t.add_argument("--video", required=True, help="packed stereo video written by dreamitate generate")
+    t.add_argument("--rig", required=True, help="rig.json at the video's resolution (generate writes VIDEO.rig.json)")
+    t.add_argument("--mesh", required=True, help="the tool's CAD mesh (OBJ, STL, PLY)")
+    t.add_argument("--units", required=True, choices=("m", "mm"), help="units of the mesh file's coordinates")
+    t.add_argument("--out", required=True, help="output .npz (a .json with the same content is written beside it)")
+    t.add_argument("--tool-rgb", default=None, help="the tool's colour R,G,B (0..255) for colour segmentation")
+    t.add_argument("--base-extrinsic", default=None,
+                   help="JSON with T_base_cam1 (camera 1 in the robot base frame): also writes T_base_tool")
+    t.set_defaults(fn=_cmd_track)
+
+    sub.add_parser("evaluate", add_help=False,
+                   help="closed-loop evaluation in simulation (dreamitate evaluate --help for its flags)")
 
     g = sub.add_parser("generate", help="generate a stereo video of the task from two camera images (real rig)")
     g.add_argument("--cam1", required=True, help="camera-1 image (the rig's cam1 resolution)")
     g.add_argument("--cam2", required=True, help="camera-2 image")
     g.add_argument("--rig", required=True, help="rig.json of the two cameras")
-    g.add_argument("--checkpoint", required=True, help="folder of a diffusers-format SVD pipeline (unet/, vae/, image_encoder/)")
+    g.add_argument("--checkpoint", required=True,
+                   help="model folder: a model pack (e.g. assets/checkpoints/push_shape_small) or a diffusers SVD pipeline")
     g.add_argument("--out", required=True, help="output mp4 (a .rig.json and a .json are written beside it)")
-    g.add_argument("--size", default="768x448", help="model resolution WxH (the paper's: 768x448)")
-    g.add_argument("--steps", type=int, default=30)
+    g.add_argument("--size", default=None, help="model resolution WxH (default: the checkpoint's; paper 768x448)")
+    g.add_argument("--steps", type=int, default=None, help="sampler steps (default: the checkpoint's; paper 30)")
     g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance (paper 1.0: no unconditional pass)")
-    g.add_argument("--fps", type=int, default=6, help="fps_id micro-conditioning (the task's fps)")
-    g.add_argument("--motion-bucket-id", type=int, default=200)
+    g.add_argument("--fps", type=int, default=None, help="fps_id micro-conditioning (default: the checkpoint's)")
+    g.add_argument("--motion-bucket-id", type=int, default=None, help="default: the checkpoint's (paper 200)")
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(fn=_cmd_generate)
 
@@ -83,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_DELEGATED = {"train-video": ".video.train_cli", "collect": ".collect"}
+_DELEGATED = {"train-video": ".video.train_cli", "collect": ".collect", "evaluate": ".evaluate"}
 
 
 def main(argv=None) -> int:

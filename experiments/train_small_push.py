@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stage", choices=("all", "vae", "unet"), default="all", help="run only this stage")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
 
@@ -75,7 +76,9 @@ def main(argv=None) -> int:
     cache = a.cache_dir or str(out / "clip_cache")
 
     vae_dir = out / "vae"
-    if not MP.is_pack(vae_dir):
+    if a.stage == "unet" and not MP.is_pack(vae_dir):
+        raise ValueError(f"--stage unet: no trained VAE at {vae_dir} (run --stage vae first)")
+    if a.stage != "unet" and not MP.is_pack(vae_dir):
         t0 = time.time()
         pcfg = train_cli.model_config("small", a.width, a.height)
         vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk)
@@ -97,6 +100,8 @@ def main(argv=None) -> int:
     else:
         print(f"VAE: using {vae_dir}", flush=True)
 
+    if a.stage == "vae":
+        return 0
     export = a.export or str(out / "pack")
     argv_t = ["--task", "push_shape", "--config", "small", "--data", a.data, "--out", str(out / "unet"),
               "--vae", str(vae_dir), "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),

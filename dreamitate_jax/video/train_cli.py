@@ -144,6 +144,15 @@ def _select_episodes(root: str, split: str):
     return eps, listing
 
 
+def _has_target_overlay(episodes) -> bool:
+    """Whether the training videos carry push-shape's goal overlay (``meta.extra.target_overlay``,
+    written by ``dreamitate collect``): a model trained on them expects it in its input."""
+    from dreamitate_jax.data import episode as ep
+
+    metas = [ep.open_episode(p).meta for p in episodes[:8]]
+    return bool(metas) and all(m is not None and m.extra.get("target_overlay") is not None for m in metas)
+
+
 def _strip(cond_images, video, split: int):
     """PNG strip (uint8): row 1 = view-1 conditioning image + frames [0, split), row 2 = view 2's."""
     import numpy as np
@@ -396,7 +405,7 @@ def main(argv=None) -> int:
 
         info = dict(task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
                     motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, train_steps=int(step),
-                    ema=tcfg.ema_decay is not None)
+                    ema=tcfg.ema_decay is not None, target_overlay=_has_target_overlay(episodes))
         files = MP.save_pack(args.export, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None), info=info)
         print(f"exported model pack {args.export} ({sum(f.stat().st_size for f in files) / 1e6:.1f} MB)", flush=True)
     return 0

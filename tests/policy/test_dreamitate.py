@@ -1,0 +1,296 @@
+"""The Dreamitate policy's pure steps (analytic cases) and the policy end to end: a tiny random
+model whose video cannot be tracked (plan flagged, never executed), and a known-good video of
+the tool rendered by MuJoCo along a true push, tracked and executed, scored against executing
+the true trajectory directly with C MuJoCo."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamitate_jax.camera import StereoRig
+from dreamitate_jax.policy import dreamitate as dp
+
+
+# ----------------------------------------------------------------------------- pure steps
+
+
+def test_camera_to_world_analytic():
+    # camera 1 1 m above the world origin looking straight down: x_cam = x_world, y_cam = -y_world
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T_wc[:3, 3] = [0.0, 0.0, 1.0]
+    T_ct = np.eye(4)
+    T_ct[:3, 3] = [0.1, 0.2, 0.7]  # 0.7 m in front of the camera, rotated like the camera
+    T = np.asarray(dp.camera_to_world(T_ct, T_wc))
+    np.testing.assert_allclose(T[:3, 3], [0.1, -0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(T[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-6)
+    # a tool mounted 5 cm out along the flange z: the flange sits 5 cm behind the tool frame
+    # along the tool's z (which points down here), i.e. 5 cm higher
+    off = np.eye(4)
+    off[:3, 3] = [0.0, 0.0, 0.05]
+    F = np.asarray(dp.camera_to_world(T_ct, T_wc, off))
+    np.testing.assert_allclose(F[:3, 3], [0.1, -0.2, 0.35], atol=1e-6)
+    # batched (T, 4, 4), against the plain matrix product in float64
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    Ts = np.tile(np.eye(4), (5, 1, 1))
+    Ts[:, :3, :3] = Rotation.random(5, random_state=1).as_matrix()
+    Ts[:, :3, 3] = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(np.asarray(dp.camera_to_world(Ts, T_wc)), T_wc[None] @ Ts, atol=1e-5)
+
+
+def test_unpack_stereo_layout():
+    v = np.zeros((25, 2, 2, 3), np.uint8)
+    v[:, 0, 0, 0] = np.arange(25)
+    f1, f2 = dp.unpack_stereo(v, 13)
+    assert f1.shape == f2.shape == (12, 2, 2, 3)
+    assert f1[:, 0, 0, 0].tolist() == list(range(1, 13))
+    assert f2[:, 0, 0, 0].tolist() == list(range(13, 25))
+    with pytest.raises(ValueError, match="25 frames"):
+        dp.unpack_stereo(v[:24], 13)
+
+
+def _line(n=12, z=0.2):
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = np.diag([1.0, -1.0, -1.0])  # tool z down
+    T[:, 0, 3] = np.linspace(0.0, 0.11, n)  # 10 mm per frame
+    T[:, 2, 3] = z
+    return T
+
+
+def test_check_plan_flags():
+    cfg = dp.PolicyConfig()
+    tips = [(0.0, 0.0, 0.18)]  # tool point 18 cm along the tool z (pointing down)
+    ok = np.ones(12, bool)
+    assert dp.check_plan(_line(), ok, cfg, tips) == (True, "")
+    few = ok.copy()
+    few[:5] = False  # 7 of 12 < min_valid 8
+    chk = dp.check_plan(_line(), few, cfg, tips)
+    assert not chk.usable and "7 of 12" in chk.reason
+    bad = _line()
+    bad[4, 0, 3] = np.nan
+    assert "non-finite" in dp.check_plan(bad, ok, cfg, tips).reason
+    jump = _line()
+    jump[6:, 1, 3] += 0.2  # 20 cm sideways between frames 6 and 7 (1-based)
+    chk = dp.check_plan(jump, ok, cfg, tips)
+    assert not chk.usable and "jump" in chk.reason and "frames 6 and 7" in chk.reason
+    # a gap of invalid frames divides the jump: 20 cm over 4 frames = 50 mm/frame is plausible
+    gap = ok.copy()
+    gap[5:8] = False
+    jump2 = _line()
+    jump2[8:, 1, 3] += 0.2
+    assert dp.check_plan(jump2, gap, cfg, tips).usable
+    spin = _line()
+    c, s = math.cos(math.radians(90)), math.sin(math.radians(90))
+    spin[6:, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ spin[6:, :3, :3]
+    assert "deg/frame" in dp.check_plan(spin, ok, cfg, tips).reason
+    # tool point at z = 0.2 - 0.18 = 0.02 (fine); at 0.14 - 0.18 = -0.04 (below the table)
+    low = _line(z=0.14)
+    chk = dp.check_plan(low, ok, cfg, tips)
+    assert not chk.usable and "below the table" in chk.reason and "-40 mm" in chk.reason
+
+
+def test_fill_invalid_interpolates():
+    T = _line()
+    valid = np.ones(12, bool)
+    valid[[0, 4, 5, 11]] = False
+    broken = T.copy()
+    broken[~valid, :3, 3] = 9.0
+    F = dp.fill_invalid(broken, valid)
+    # frames 4, 5 lie on the straight line between 3 and 6: exact linear interpolation
+    np.testing.assert_allclose(F[4:6, :3, 3], T[4:6, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(F[0, :3, 3], T[1, :3, 3])  # held from the first valid frame
+    np.testing.assert_allclose(F[11, :3, 3], T[10, :3, 3])  # held from the last valid one
+    np.testing.assert_allclose(F[valid], T[valid])
+    # with a lift: untracked first frames come down onto the first tracked pose from above,
+    # untracked last frames go up from the last one
+    first = np.ones(12, bool)
+    first[:3] = False
+    first[10:] = False
+    L = dp.fill_invalid(T, first, lift=0.06)
+    np.testing.assert_allclose(L[:3, 2, 3], T[3, 2, 3] + 0.06 * np.array([3, 2, 1]) / 3)
+    np.testing.assert_allclose(L[:3, :2, 3], np.broadcast_to(T[3, :2, 3], (3, 2)))
+    np.testing.assert_allclose(L[10:, 2, 3], T[9, 2, 3] + 0.06 * np.array([1, 2]) / 2)
+
+
+def test_symmetry_unwrap_and_the_tools_symmetry():
+    T = _line()
+    flip = np.diag([-1.0, -1.0, 1.0])  # 180 deg about the tool z
+    F = T.copy()
+    F[[2, 5, 6, 9], :3, :3] = F[[2, 5, 6, 9], :3, :3] @ flip
+    valid = np.ones(12, bool)
+    cfg = dp.PolicyConfig()
+    assert "deg/frame" in dp.check_plan(F, valid, cfg).reason  # the flips look like jumps
+    U = dp.unwrap_symmetry(F, valid, dp.symmetry_rotations("pusher"))
+    np.testing.assert_allclose(U, T, atol=1e-12)
+    assert dp.check_plan(U, valid, cfg).usable
+    np.testing.assert_allclose(dp.unwrap_symmetry(F, valid, dp.symmetry_rotations("scooper")), F)
+    # the claimed symmetry holds for the CAD meshes (trimesh, nearest vertex after the turn)
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from dreamitate_jax.sim import tools
+
+    for name in ("pusher", "brush"):
+        v = np.asarray(trimesh.load(tools.tool_mesh_path(name), force="mesh").vertices)
+        d, _ = cKDTree(v).query(v @ flip.T)
+        assert d.max() < 1e-6, (name, d.max())
+    v = np.asarray(trimesh.load(tools.tool_mesh_path("scooper"), force="mesh").vertices)
+    assert cKDTree(v).query(v @ flip.T)[0].max() > 1e-3  # the scooper is not symmetric
+
+
+# ----------------------------------------------------------------------------- end to end
+
+from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
+from dreamitate_jax.tracking.track import TrackConfig  # noqa: E402
+
+
+def test_policy_config_validation():
+    with pytest.raises(ValueError, match="split"):
+        dp.PolicyConfig(num_frames=25, split=10)
+    with pytest.raises(ValueError, match="min_valid"):
+        dp.PolicyConfig(min_valid=13)
+
+
+@pytest.mark.slow
+def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
+    """Every stage with the tiny config: random weights -> a video with no tool -> tracking
+    fails -> the plan is flagged, re-sampled, flagged again and never executed: the shape stays
+    where the scene put it (the scene's own metric at its start pose)."""
+    from dreamitate_jax import evaluate as ev
+    from dreamitate_jax.sim.demonstrator import scene_key
+    from dreamitate_jax.sim.tasks import push_shape as ps
+    from dreamitate_jax.video import pipeline as pl
+    from dreamitate_jax.video.train_cli import model_config
+
+    W, H = 48, 32
+    pcfg = model_config("tiny", W, H)
+    params = pl.init_pipeline_params(pcfg, jax.random.PRNGKey(0))
+    cfg = dp.PolicyConfig(width=W, height=H, num_steps=2, samples=1)
+    tc = TrackConfig(refine=RefineConfig(coarse_size=16, fine_size=24, n_hypotheses=32, top_k=1, coarse_iters=2,
+                                         fine_iters=2), coarse_faces=60, fine_faces=80, joint_top_k=0, joint_iters=2)
+    policy = dp.DreamitatePolicy.from_parts(cfg, pcfg, params, track_config=tc)
+    ecfg = ev.EvalConfig(trials=1, samples=1, chunks=1, resample=1, backend="c", figures=1, videos=1,
+                         progress=False)
+    res = ev.evaluate(policy, ecfg, tmp_path, log=lambda *a: None)
+    assert res["plans"] == 1 and res["skipped_plans"] == 1 and res["flagged_plans"] == 2  # first try + resample
+    assert all("tracking" in f["reason"] or "jump" in f["reason"] or "table" in f["reason"] for f in res["flagged"])
+    trial = res["per_trial"][0]
+    sc = ps.make_scene(scene_key(ev.trial_seed(0, 0)), "test", rig=StereoRig.paper_default().crop_resize(2 * W, 2 * H))
+    ref = ps.metric(sc.meta["boxes"], jnp.asarray(sc.meta["start"], jnp.float32), jnp.asarray(sc.meta["target"]),
+                    sc.meta["symmetry"], StereoRig.paper_default())
+    assert trial["shape"] == sc.meta["shape"]
+    assert abs(trial["iou"] - float(ref["iou"])) < 1e-3  # nothing was executed
+    assert (tmp_path / "figures" / "trial_00000.png").is_file()
+    assert not (tmp_path / "videos").exists() or not list((tmp_path / "videos").glob("*.mp4"))
+
+
+# the tracker settings of the known-good-video tests (shared compile: same config and shapes)
+TRACK = dp.default_track_config(192, 112)
+
+
+def demonstration_clip(scene_seed, W, H):
+    """The human-like demonstrator's push on the scene of ``scene_seed`` (no hand), rendered by
+    MuJoCo at 6 fps at ``W x H`` and packed as the video model packs (frame 0 = camera-1 empty
+    scene, 12 camera-1 frames, 12 camera-2 frames; the 12th repeats the 11th, as the clip
+    pipeline pads a 12-frame recording). Returns (video (25, H, W, 3), T_world_tool (12, 4, 4),
+    DemoResult)."""
+    from dreamitate_jax.sim import demonstrator as dm
+    from dreamitate_jax.sim import render
+
+    rig = StereoRig.paper_default().crop_resize(W, H)
+    state, v1, v2 = {}, [], []
+
+    def hook(m):
+        state["r"] = render.Renderer(m, W, H)
+
+    def on_frame(m, d, i):
+        v1.append(state["r"].render(d, "cam1", depth=False, seg=False)["rgb"])
+        v2.append(state["r"].render(d, "cam2", depth=False, seg=False)["rgb"])
+
+    try:
+        res = dm.run_demonstration("push_shape", scene_seed, "test", rig=rig, cfg=dm.DemoConfig(fps=6.0, hand=False),
+                                   on_frame=on_frame, model_hook=hook)
+    finally:
+        state["r"].close()
+    assert res.n_frames == 12
+    pad = lambda v: v[1:] + v[-1:]
+    video = np.stack([v1[0]] + pad(v1) + pad(v2))
+    T = np.concatenate([res.T_world_tool[1:], res.T_world_tool[-1:]], 0)
+    return video, T, res
+
+
+@pytest.mark.slow
+def test_known_good_video_is_tracked_and_executed(tmp_path):
+    """The demonstrator's own push, rendered by MuJoCo at the model resolution, is injected as
+    the generated video; the policy tracks it, the harness executes it on the robot (C MuJoCo)
+    and scores it. Reference: the true (demonstrated) trajectory executed directly on the robot
+    (``execute_c``) and scored with the scene's metric."""
+    from dreamitate_jax import evaluate as ev
+    from dreamitate_jax.sim import execute as ex
+    from dreamitate_jax.sim.demonstrator import scene_key
+    from dreamitate_jax.sim.tasks import push_shape as ps
+
+    W, H = 192, 112
+    # evaluation seed whose trial-0 scene has a successful demonstration and a foam colour unlike
+    # the yellow pusher (seed 1: an orange hexagon, which the colour segmentation takes for the tool)
+    SEED = 6
+    rig = StereoRig.paper_default().crop_resize(W, H)
+    video, T_true, demo = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
+    assert demo.success
+    sc = ps.make_scene(scene_key(ev.trial_seed(SEED, 0)), "test", rig=rig)
+    assert sc.meta["shape"] == demo.scene.meta["shape"]
+    calls = []
+
+    def generate_fn(im1, im2, keys):
+        calls.append(len(im1))
+        # the observation the harness rendered is the scene without the arm: the clip's frame 0
+        assert np.abs(im1[0].astype(int) - video[0].astype(int)).mean() < 2.0
+        return np.repeat(video[None], len(im1), 0)
+
+    cfg = dp.PolicyConfig(width=W, height=H, samples=1)
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking.mesh import load_mesh
+
+    mesh = load_mesh(tools.tool_mesh_path("pusher"), "m")
+    policy = dp.DreamitatePolicy(cfg, generate_fn, dp.make_track_fn(mesh, dp.tool_rgb("pusher"), TRACK))
+
+    ecfg = ev.EvalConfig(trials=1, seed=SEED, samples=1, chunks=1, resample=0, backend="c", camera_size=(W, H), figures=1,
+                         videos=1, progress=False)
+    res = ev.evaluate(policy, ecfg, tmp_path, log=lambda *a: None)
+    assert calls == [1]
+    assert res["skipped_plans"] == 0, res["flagged"]
+    # the plan itself: the tracked world trajectory (as executed) against the truth
+    plan = np.load(tmp_path / "trials" / "trial_00000.npz")
+    assert bool(plan["r0_c0_usable"])
+    err = np.linalg.norm(plan["r0_c0_T_world_tool"][:, :3, 3] - T_true[:, :3, 3], axis=-1)
+    assert np.median(err) < 0.01, err
+
+    # reference: the true trajectory through C MuJoCo, scored by the scene's metric. Pushes are
+    # chaotic (5e-8 m on the waypoints moves the IoU by ~0.1), so the reference is the spread
+    # over the truth shifted by up to the tracker's error (+-4 mm)
+    m = sc.compile()
+    h = ex.arm_handles(m, sc)
+    adr = m.jnt_qposadr[m.joint("shape_free").id]
+    ref = []
+    for dx, dy in [(0, 0), (0.004, 0), (-0.004, 0), (0, 0.004), (0, -0.004)]:
+        T = T_true.copy()
+        T[:, 0, 3] += dx
+        T[:, 1, 3] += dy
+        d = ex.initial_data(m, h)
+        q, _ = ex.execute_c(m, d, h, T[None], ex.ExecConfig(waypoint_hz=6.0))
+        pose = ps.object_pose(jnp.asarray(q[-1][adr:adr + 7], jnp.float32))
+        met = ps.metric(sc.meta["boxes"], pose, jnp.asarray(sc.meta["target"]), sc.meta["symmetry"],
+                        StereoRig.paper_default())
+        ref.append((float(met["iou"]), float(met["rot_err_deg"])))
+    ref = np.array(ref)
+    start = res["per_trial"][0]["start_iou"]
+    got = res["per_trial"][0]
+    assert ref[:, 0].min() > start + 0.2  # the true push does move the shape towards the target
+    assert ref[:, 0].min() - 0.1 < got["iou"] < ref[:, 0].max() + 0.1, (got, ref)
+    assert got["rot_err_deg"] < ref[:, 1].max() + 6.0, (got, ref)
+    assert (tmp_path / "videos" / "trial_00000.mp4").is_file()
+    assert (tmp_path / "figures" / "trial_00000.png").is_file()

@@ -1,0 +1,163 @@
+"""``dreamitate track`` on a synthetic packed stereo video: the tool rendered by MuJoCo along
+known poses, packed as ``dreamitate generate`` packs (frame 0 camera-1 empty scene, 12
+camera-1 frames, 12 camera-2 frames), written as mp4 with its rig, video.json and input
+images; the tracked trajectory is compared with the known poses, in camera 1 and in the robot
+base. Bad inputs give one clear error."""
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dreamitate_jax import cli
+from dreamitate_jax import evaluate as ev
+from dreamitate_jax.camera import StereoRig
+from dreamitate_jax.data.video_io import write_video
+from dreamitate_jax.realrig import read_packed_video, track_video
+from dreamitate_jax.sim import tools
+from dreamitate_jax.sim.demonstrator import scene_key
+from dreamitate_jax.sim.tasks import push_shape as ps
+
+sys.path.insert(0, str(Path(__file__).parent / "policy"))
+from test_dreamitate import demonstration_clip  # noqa: E402
+
+W, H = 192, 112
+
+
+def _write_packed(folder, with_inputs=True, demo=False):
+    """A packed video with its files; ``demo``: the demonstrator's push (moving shape), else
+    the tool alone along a scripted push over a still scene (cheap)."""
+    rig = StereoRig.paper_default().crop_resize(W, H)
+    if demo:
+        video, T, res = demonstration_clip(ev.trial_seed(6, 0), W, H)
+        bgs = ev.render_tool_clip(res.scene, T)[1]
+    else:
+        sc = ps.make_scene(scene_key(7), "test", rig=rig)
+        T = ps.expert_trajectory(sc.meta, hz=3.0, push_speed=0.1)[:12]
+        T = np.concatenate([T, np.repeat(T[-1:], 12 - len(T), 0)], 0)
+        video, bgs = ev.render_tool_clip(sc, T)
+    folder.mkdir(parents=True, exist_ok=True)
+    vp = folder / "video.mp4"
+    write_video(vp, video, fps=6)
+    rig.save(folder / "video.rig.json")
+    meta = dict(num_frames=25, split=13, fps=6)
+    if with_inputs:
+        meta["inputs"] = ["video.cam1.png", "video.cam2.png"]
+        for name, im in zip(meta["inputs"], bgs):
+            cv2.imwrite(str(folder / name), im[..., ::-1])
+    (folder / "video.json").write_text(json.dumps(meta))
+    return vp, rig, T
+
+
+@pytest.mark.slow
+def test_track_cli_recovers_known_poses(tmp_path, capsys):
+    vp, rig, T_world = _write_packed(tmp_path / "gen", demo=True)
+    # camera 1 in the UR5e base frame: T_base_cam1 = inv(T_world_base) @ T_world_cam1
+    T_base_cam1 = np.linalg.inv(ps.UR5E_BASE) @ np.asarray(rig.T_world_cam1, np.float64)
+    (tmp_path / "base.json").write_text(json.dumps({"T_base_cam1": T_base_cam1.tolist()}))
+    out = tmp_path / "traj.npz"
+    rgb = ",".join(str(int(round(255 * c))) for c in tools.tool_spec("pusher").rgba[:3])
+    rc = cli.main(["track", "--video", str(vp), "--rig", str(tmp_path / "gen" / "video.rig.json"),
+                   "--mesh", str(tools.tool_mesh_path("pusher")), "--units", "m", "--out", str(out),
+                   "--tool-rgb", rgb, "--base-extrinsic", str(tmp_path / "base.json")])
+    assert rc == 0, capsys.readouterr().err
+    z = np.load(out)
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert z["T_cam1_tool"].shape == (12, 4, 4) and z["valid"].shape == (12,) and doc["frames"] == 12
+    np.testing.assert_allclose(z["time_s"], (np.arange(12) + 1) / 6.0)
+    valid = z["valid"]
+    assert valid.sum() >= 8, z["score"]
+    T_c1_true = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
+    err_c1 = np.linalg.norm(z["T_cam1_tool"][valid, :3, 3] - T_c1_true[valid, :3, 3], axis=-1)
+    assert np.median(err_c1) < 0.008, err_c1
+    # the base-frame trajectory against the truth expressed in the robot base directly
+    T_base_true = np.linalg.inv(ps.UR5E_BASE)[None] @ T_world
+    err_b = np.linalg.norm(z["T_base_tool"][valid, :3, 3] - T_base_true[valid, :3, 3], axis=-1)
+    np.testing.assert_allclose(err_b, err_c1, atol=1e-6)  # a rigid change of frame keeps the errors
+    np.testing.assert_allclose(np.asarray(doc["T_base_tool"]), z["T_base_tool"], atol=1e-5)
+    assert doc["background2"] == "input image"
+
+
+def test_read_packed_video_defaults_and_backgrounds(tmp_path):
+    vp, rig, _ = _write_packed(tmp_path, with_inputs=False)
+    (tmp_path / "video.json").unlink()  # no metadata: 25 / 13 at 6 fps assumed
+    f1, f2, bg1, bg2, pk = read_packed_video(vp, rig)
+    assert f1.shape == f2.shape == (12, H, W, 3) and pk["fps"] == 6.0 and pk["split"] == 13
+    assert "median" in pk["background2"]
+    assert bg1.shape == bg2.shape == (H, W, 3)
+
+
+def test_track_bad_inputs(tmp_path, capsys):
+    vp, rig, _ = _write_packed(tmp_path / "gen")
+    rigp = tmp_path / "gen" / "video.rig.json"
+    mesh = str(tools.tool_mesh_path("pusher"))
+    out = str(tmp_path / "t.npz")
+    with pytest.raises(ValueError, match="nope.obj: mesh file does not exist"):
+        track_video(str(vp), str(rigp), str(tmp_path / "nope.obj"), "m", out)
+    bad = tmp_path / "gen" / "broken.mp4"
+    bad.write_bytes(vp.read_bytes()[: len(vp.read_bytes()) // 2])
+    with pytest.raises(ValueError, match="broken.mp4"):
+        track_video(str(bad), str(rigp), mesh, "m", out)
+    full = tmp_path / "full_rig.json"
+    StereoRig.paper_default().save(full)
+    with pytest.raises(ValueError, match="1280x720 but the video is 192x112"):
+        track_video(str(vp), str(full), mesh, "m", out)
+    (tmp_path / "gen" / "video.json").write_text(json.dumps(dict(num_frames=25, split=10)))
+    with pytest.raises(ValueError, match="equal length"):
+        track_video(str(vp), str(rigp), mesh, "m", out)
+    with pytest.raises(ValueError, match="expected a .npz"):
+        track_video(str(vp), str(rigp), mesh, "m", str(tmp_path / "t.txt"))
+    # through the CLI: one line, exit code 2, nothing written
+    rc = cli.main(["track", "--video", str(vp), "--rig", str(full), "--mesh", mesh, "--units", "mm", "--out", out])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("dreamitate track: error:") and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "t.npz").exists() and not list(tmp_path.glob(".t.npz*"))
+
+
+@pytest.mark.slow
+def test_generate_with_a_model_pack_then_read_back(tmp_path, capsys):
+    """``dreamitate generate --checkpoint PACK``: the model's size and settings come from the
+    pack's info; the outputs (video, model-resolution rig, video.json, the two input images)
+    are what ``dreamitate track`` reads."""
+    import jax
+
+    from dreamitate_jax.camera import crop_resize_image
+    from dreamitate_jax.video import pipeline as pl
+    from dreamitate_jax.video.modelpack import save_pack
+    from dreamitate_jax.video.train_cli import model_config
+
+    w, h = 32, 16
+    pcfg = model_config("tiny", w, h)
+    save_pack(tmp_path / "pack", pcfg, pl.init_pipeline_params(pcfg, jax.random.PRNGKey(0)),
+              info=dict(task="push_shape", width=w, height=h, fps=6, fps_id=6, motion_bucket_id=200, num_steps=2))
+    rig = StereoRig.paper_default()
+    rig.save(tmp_path / "rig.json")
+    rng = np.random.default_rng(0)
+    ims = [rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8) for _ in range(2)]
+    for name, im in zip(("a.png", "b.png"), ims):
+        cv2.imwrite(str(tmp_path / name), im[..., ::-1])
+    out = tmp_path / "gen" / "video.mp4"
+    out.parent.mkdir()
+    rc = cli.main(["generate", "--cam1", str(tmp_path / "a.png"), "--cam2", str(tmp_path / "b.png"), "--rig",
+                   str(tmp_path / "rig.json"), "--checkpoint", str(tmp_path / "pack"), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["size"] == [w, h] and meta["steps"] == 2 and meta["num_frames"] == 25 and meta["split"] == 13
+    rig_m = StereoRig.load(out.with_suffix(".rig.json"))
+    # the model-resolution intrinsics: centre crop 1280x720 -> 1280x640 at y0 = 40, then / 40
+    assert (rig_m.cam1.width, rig_m.cam1.height) == (w, h)
+    np.testing.assert_allclose([rig_m.cam1.fx, rig_m.cam1.cy], [910 / 40, (360 - 40 + 0.5) / 40 - 0.5], atol=1e-4)
+    for name, im in zip(meta["inputs"], ims):
+        png = cv2.imread(str(out.parent / name))[..., ::-1]
+        np.testing.assert_array_equal(png, crop_resize_image(im, w, h))
+    f1, f2, bg1, bg2, pk = read_packed_video(out, rig_m)
+    assert f1.shape == (12, h, w, 3) and pk["background2"] == "input image"
+    np.testing.assert_array_equal(bg2, crop_resize_image(ims[1], w, h))
+
+
+def test_demo_names_a_missing_checkpoint(tmp_path, capsys):
+    rc = cli.main(["demo", "--checkpoint", str(tmp_path / "push_shape_small"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "push_shape_small is missing" in err and len(err.strip().splitlines()) == 1
