@@ -56,6 +56,10 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", choices=("small", "micro"), default="small",
+                   help="small (GPU; the shipped model) or micro (trainable on a CPU)")
+    p.add_argument("--vae-frames", type=int, default=None, help="train the VAE on the first N frames of each clip")
+    p.add_argument("--log-every", type=int, default=100)
     p.add_argument("--stage", choices=("all", "vae", "unet"), default="all", help="run only this stage")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -80,13 +84,14 @@ def main(argv=None) -> int:
         raise ValueError(f"--stage unet: no trained VAE at {vae_dir} (run --stage vae first)")
     if a.stage != "unet" and not MP.is_pack(vae_dir):
         t0 = time.time()
-        pcfg = train_cli.model_config("small", a.width, a.height)
-        vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk)
+        pcfg = train_cli.model_config(a.config, a.width, a.height)
+        vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk,
+                                 max_frames=a.vae_frames)
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
                             spec=spec, max_steps=a.vae_steps, workers=a.workers, prefetch=4, cache_dir=cache)
         try:
             vparams, vae_cfg, hist = TV.train_vae(loader, pcfg.vae, vcfg, jax.random.PRNGKey(a.seed + 17),
-                                                  max_seconds=a.vae_seconds)
+                                                  max_seconds=a.vae_seconds, log_every=min(a.log_every, 50))
         finally:
             loader.close()
         pcfg = pcfg.__class__(pcfg.unet, vae_cfg, pcfg.embedder, pcfg.num_frames, pcfg.split, pcfg.decode_chunk,
@@ -103,11 +108,11 @@ def main(argv=None) -> int:
     if a.stage == "vae":
         return 0
     export = a.export or str(out / "pack")
-    argv_t = ["--task", "push_shape", "--config", "small", "--data", a.data, "--out", str(out / "unet"),
+    argv_t = ["--task", "push_shape", "--config", a.config, "--data", a.data, "--out", str(out / "unet"),
               "--vae", str(vae_dir), "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),
               "--warmup-steps", "200", "--ema-decay", str(a.ema_decay), "--width", str(a.width),
               "--height", str(a.height), "--seed", str(a.seed), "--workers", str(a.workers), "--prefetch", "6",
-              "--cache-dir", cache, "--log-every", "100", "--checkpoint-every", "1000", "--keep", "1",
+              "--cache-dir", cache, "--log-every", str(a.log_every), "--checkpoint-every", "1000", "--keep", "1",
               "--sample-every", "0", "--export", export, "--sync-checkpoints"]
     if a.unet_seconds is not None:
         argv_t += ["--max-seconds", str(a.unet_seconds)]

@@ -1,11 +1,11 @@
 """``dreamitate track`` on a synthetic packed stereo video: the tool rendered by MuJoCo along
 known poses, packed as ``dreamitate generate`` packs (frame 0 camera-1 empty scene, 12
 camera-1 frames, 12 camera-2 frames), written as mp4 with its rig, video.json and input
-images; the tracked trajectory is compared with the known poses, in camera 1 and in the robot
-base. Bad inputs give one clear error."""
+images. Bad inputs give one clear error. (The tracked trajectory of the demonstrator's push
+against its known poses, in camera 1 and in the robot base, is
+``tests/policy/test_dreamitate.py::test_track_cli_recovers_known_poses``: it shares that
+video with the policy's known-good-video test.)"""
 import json
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,24 +20,16 @@ from dreamitate_jax.sim import tools
 from dreamitate_jax.sim.demonstrator import scene_key
 from dreamitate_jax.sim.tasks import push_shape as ps
 
-sys.path.insert(0, str(Path(__file__).parent / "policy"))
-from test_dreamitate import demonstration_clip  # noqa: E402
-
 W, H = 192, 112
 
 
-def _write_packed(folder, with_inputs=True, demo=False):
-    """A packed video with its files; ``demo``: the demonstrator's push (moving shape), else
-    the tool alone along a scripted push over a still scene (cheap)."""
+def _write_packed(folder, with_inputs=True):
+    """A packed video with its files: the tool alone along a scripted push over a still scene."""
     rig = StereoRig.paper_default().crop_resize(W, H)
-    if demo:
-        video, T, res = demonstration_clip(ev.trial_seed(6, 0), W, H)
-        bgs = ev.render_tool_clip(res.scene, T)[1]
-    else:
-        sc = ps.make_scene(scene_key(7), "test", rig=rig)
-        T = ps.expert_trajectory(sc.meta, hz=3.0, push_speed=0.1)[:12]
-        T = np.concatenate([T, np.repeat(T[-1:], 12 - len(T), 0)], 0)
-        video, bgs = ev.render_tool_clip(sc, T)
+    sc = ps.make_scene(scene_key(7), "test", rig=rig)
+    T = ps.expert_trajectory(sc.meta, hz=3.0, push_speed=0.1)[:12]
+    T = np.concatenate([T, np.repeat(T[-1:], 12 - len(T), 0)], 0)
+    video, bgs = ev.render_tool_clip(sc, T)
     folder.mkdir(parents=True, exist_ok=True)
     vp = folder / "video.mp4"
     write_video(vp, video, fps=6)
@@ -49,35 +41,6 @@ def _write_packed(folder, with_inputs=True, demo=False):
             cv2.imwrite(str(folder / name), im[..., ::-1])
     (folder / "video.json").write_text(json.dumps(meta))
     return vp, rig, T
-
-
-@pytest.mark.slow
-def test_track_cli_recovers_known_poses(tmp_path, capsys):
-    vp, rig, T_world = _write_packed(tmp_path / "gen", demo=True)
-    # camera 1 in the UR5e base frame: T_base_cam1 = inv(T_world_base) @ T_world_cam1
-    T_base_cam1 = np.linalg.inv(ps.UR5E_BASE) @ np.asarray(rig.T_world_cam1, np.float64)
-    (tmp_path / "base.json").write_text(json.dumps({"T_base_cam1": T_base_cam1.tolist()}))
-    out = tmp_path / "traj.npz"
-    rgb = ",".join(str(int(round(255 * c))) for c in tools.tool_spec("pusher").rgba[:3])
-    rc = cli.main(["track", "--video", str(vp), "--rig", str(tmp_path / "gen" / "video.rig.json"),
-                   "--mesh", str(tools.tool_mesh_path("pusher")), "--units", "m", "--out", str(out),
-                   "--tool-rgb", rgb, "--base-extrinsic", str(tmp_path / "base.json")])
-    assert rc == 0, capsys.readouterr().err
-    z = np.load(out)
-    doc = json.loads(out.with_suffix(".json").read_text())
-    assert z["T_cam1_tool"].shape == (12, 4, 4) and z["valid"].shape == (12,) and doc["frames"] == 12
-    np.testing.assert_allclose(z["time_s"], (np.arange(12) + 1) / 6.0)
-    valid = z["valid"]
-    assert valid.sum() >= 8, z["score"]
-    T_c1_true = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
-    err_c1 = np.linalg.norm(z["T_cam1_tool"][valid, :3, 3] - T_c1_true[valid, :3, 3], axis=-1)
-    assert np.median(err_c1) < 0.008, err_c1
-    # the base-frame trajectory against the truth expressed in the robot base directly
-    T_base_true = np.linalg.inv(ps.UR5E_BASE)[None] @ T_world
-    err_b = np.linalg.norm(z["T_base_tool"][valid, :3, 3] - T_base_true[valid, :3, 3], axis=-1)
-    np.testing.assert_allclose(err_b, err_c1, atol=1e-6)  # a rigid change of frame keeps the errors
-    np.testing.assert_allclose(np.asarray(doc["T_base_tool"]), z["T_base_tool"], atol=1e-5)
-    assert doc["background2"] == "input image"
 
 
 def test_read_packed_video_defaults_and_backgrounds(tmp_path):

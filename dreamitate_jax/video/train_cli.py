@@ -30,8 +30,8 @@ import sys
 import time
 from pathlib import Path
 
-CONFIGS = ("tiny", "small", "svd")
-DEFAULT_SIZE = {"tiny": (8, 8), "small": (192, 112), "svd": (768, 448)}
+CONFIGS = ("tiny", "micro", "small", "svd")
+DEFAULT_SIZE = {"tiny": (8, 8), "micro": (192, 112), "small": (192, 112), "svd": (768, 448)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-steps", type=int, default=30, help="Euler steps of the sample videos")
     p.add_argument("--num-samples", type=int, default=2, help="clips of the first batch used as sample scenes")
     p.add_argument("--fsdp", type=int, default=1, help="shard params / optimizer state over this many devices")
+    p.add_argument("--devices", type=int, default=None,
+                   help="use the first N devices (default: all; scaling measurements)")
     p.add_argument("--workers", type=int, default=2, help="clip-decoding threads")
     p.add_argument("--prefetch", type=int, default=2)
     p.add_argument("--cache-dir", default=None, help="cache packed clips as .npz here")
@@ -105,6 +107,18 @@ def model_config(name: str, width: int, height: int):
                              cross_attention_dim=128, norm_num_groups=16),
             V.VAEConfig.small(),
             E.SmallImageEncoderConfig(channels=(32, 64, 128), context_dim=128, grid=2, image_size=64),
+        )
+    if name == "micro":
+        # trainable on a 2-core CPU in tens of minutes (when no GPU is lent): 3 levels, 2 M UNet params
+        return P.PipelineConfig(
+            UNetConfig.small(num_frames=25, down_block_types=(DOWN_CROSS, DOWN_CROSS, "DownBlockSpatioTemporal"),
+                             up_block_types=("UpBlockSpatioTemporal", UP_CROSS, UP_CROSS),
+                             block_out_channels=(32, 64, 64), layers_per_block=(1, 1, 1),
+                             transformer_layers_per_block=(1, 1, 1), num_attention_heads=(1, 2, 2),
+                             cross_attention_dim=64, norm_num_groups=16, addition_time_embed_dim=32,
+                             projection_class_embeddings_input_dim=96),
+            V.VAEConfig(block_out_channels=(16, 16, 32, 32), layers_per_block=1, latent_channels=4, norm_num_groups=16),
+            E.SmallImageEncoderConfig(channels=(16, 32), context_dim=64, grid=2, image_size=32, groups=8),
         )
     if name == "tiny":
         ucfg = UNetConfig.tiny(
@@ -295,7 +309,12 @@ def main(argv=None) -> int:
     cfg_json = T.config_json(pcfg, tcfg)
     is_main = jax.process_index() == 0
 
-    mesh = S.make_mesh(fsdp=args.fsdp)
+    devs = jax.devices()
+    if args.devices is not None:
+        if not 1 <= args.devices <= len(devs):
+            raise ValueError(f"--devices: {args.devices} is not in [1, {len(devs)}] (devices present)")
+        devs = devs[: args.devices]
+    mesh = S.make_mesh(fsdp=args.fsdp, devices=devs)
     if tcfg.batch_size % mesh.devices.size:
         raise ValueError(f"--batch-size: {tcfg.batch_size} does not divide over {mesh.devices.size} devices")
     ckpt = C.Checkpointer(ckpt_dir, every=tcfg.checkpoint_every, keep=tcfg.keep_checkpoints,

@@ -48,6 +48,7 @@ class VAETrainConfig:
     grad_weight: float = 1.0
     grad_clip: float | None = 1.0
     decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
+    max_frames: int | None = None  # train on the first frames of each clip only (cheaper; CPU)
 
     def __post_init__(self):
         if self.lr <= 0 or self.steps < 1 or self.warmup_steps < 0:
@@ -138,6 +139,8 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
         if i >= cfg.steps or (max_seconds is not None and time.time() - t0 > max_seconds):
             break
         fr = batch.arrays["frames"]
+        if cfg.max_frames is not None:
+            fr = fr[:, : cfg.max_frames]
         if len(held) < 4:
             held.append(np.asarray(fr))
         state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, i))

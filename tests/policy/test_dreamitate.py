@@ -1,7 +1,9 @@
-"""The Dreamitate policy's pure steps (analytic cases) and the policy end to end: a tiny random
-model whose video cannot be tracked (plan flagged, never executed), and a known-good video of
-the tool rendered by MuJoCo along a true push, tracked and executed, scored against executing
-the true trajectory directly with C MuJoCo."""
+"""The Dreamitate policy's pure steps (analytic cases) and the policy end to end on a known-good
+video of the tool rendered by MuJoCo along a true push: tracked and executed, scored against
+executing the true trajectory directly with C MuJoCo; and ``dreamitate track`` on that same
+video recovering the true poses; and a tiny random model whose video cannot be tracked (plan
+flagged, never executed)."""
+import json
 import math
 
 import jax
@@ -11,6 +13,8 @@ import pytest
 
 from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.policy import dreamitate as dp
+from dreamitate_jax.tracking.refine import RefineConfig
+from dreamitate_jax.tracking.track import TrackConfig
 
 
 # ----------------------------------------------------------------------------- pure steps
@@ -144,9 +148,6 @@ def test_symmetry_unwrap_and_the_tools_symmetry():
 
 # ----------------------------------------------------------------------------- end to end
 
-from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
-from dreamitate_jax.tracking.track import TrackConfig  # noqa: E402
-
 
 def test_policy_config_validation():
     with pytest.raises(ValueError, match="split"):
@@ -168,7 +169,8 @@ def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
 
     W, H = 48, 32
     pcfg = model_config("tiny", W, H)
-    params = pl.init_pipeline_params(pcfg, jax.random.PRNGKey(0))
+    # jitted init (one XLA program instead of op-by-op dispatch; the weights are just random)
+    params = jax.jit(pl.init_pipeline_params, static_argnums=0)(pcfg, jax.random.PRNGKey(0))
     cfg = dp.PolicyConfig(width=W, height=H, num_steps=2, samples=1)
     tc = TrackConfig(refine=RefineConfig(coarse_size=16, fine_size=24, n_hypotheses=32, top_k=1, coarse_iters=2,
                                          fine_iters=2), coarse_faces=60, fine_faces=80, joint_top_k=0, joint_iters=2)
@@ -188,7 +190,7 @@ def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
     assert not (tmp_path / "videos").exists() or not list((tmp_path / "videos").glob("*.mp4"))
 
 
-# the tracker settings of the known-good-video tests (shared compile: same config and shapes)
+# the tracker settings of the known-good-video tests (those of the policy at 192x112)
 TRACK = dp.default_track_config(192, 112)
 
 
@@ -223,48 +225,96 @@ def demonstration_clip(scene_seed, W, H):
     return video, T, res
 
 
-@pytest.mark.slow
-def test_known_good_video_is_tracked_and_executed(tmp_path):
-    """The demonstrator's own push, rendered by MuJoCo at the model resolution, is injected as
-    the generated video; the policy tracks it, the harness executes it on the robot (C MuJoCo)
-    and scores it. Reference: the true (demonstrated) trajectory executed directly on the robot
-    (``execute_c``) and scored with the scene's metric."""
+def _same_inputs(a, b) -> bool:
+    """Exact equality of two tracker inputs (arrays, pytrees such as the rig or mesh, tuples, configs)."""
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    if ta != tb or len(la) != len(lb):
+        return False
+    for x, y in zip(la, lb):
+        if isinstance(x, (np.ndarray, jax.Array)) or isinstance(y, (np.ndarray, jax.Array)):
+            x, y = np.asarray(x), np.asarray(y)
+            if x.shape != y.shape or x.dtype != y.dtype or not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def known_good(tmp_path_factory):
+    """The demonstrator's push on the trial-0 scene of evaluation seed 6, rendered by MuJoCo at
+    the model resolution, written as the packed mp4 ``dreamitate generate`` writes and decoded
+    back; that decoded video is injected as the generated video and the evaluation harness runs
+    the policy on it (tracks, executes on the robot with C MuJoCo, scores). The one tracker call
+    is recorded with its exact inputs, so that ``dreamitate track`` on the same files (the same
+    arrays, bit for bit) can reuse its result instead of tracking the clip a second time."""
     from dreamitate_jax import evaluate as ev
-    from dreamitate_jax.sim import execute as ex
-    from dreamitate_jax.sim.demonstrator import scene_key
-    from dreamitate_jax.sim.tasks import push_shape as ps
+    from dreamitate_jax.data.video_io import read_video, write_video
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking.mesh import load_mesh
 
     W, H = 192, 112
     # evaluation seed whose trial-0 scene has a successful demonstration and a foam colour unlike
     # the yellow pusher (seed 1: an orange hexagon, which the colour segmentation takes for the tool)
     SEED = 6
-    rig = StereoRig.paper_default().crop_resize(W, H)
-    video, T_true, demo = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
-    assert demo.success
-    sc = ps.make_scene(scene_key(ev.trial_seed(SEED, 0)), "test", rig=rig)
-    assert sc.meta["shape"] == demo.scene.meta["shape"]
-    calls = []
+    root = tmp_path_factory.mktemp("known_good")
+    raw, T_true, demo = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
+    (root / "gen").mkdir()
+    vp = root / "gen" / "video.mp4"
+    write_video(vp, raw, fps=6)
+    video, _ = read_video(vp)
+    assert video.shape == raw.shape and np.abs(video.astype(int) - raw.astype(int)).mean() < 4.0  # measured 2.8
+    calls, tracked = [], []
 
     def generate_fn(im1, im2, keys):
         calls.append(len(im1))
         # the observation the harness rendered is the scene without the arm: the clip's frame 0
-        assert np.abs(im1[0].astype(int) - video[0].astype(int)).mean() < 2.0
+        # (as MuJoCo rendered it, before the mp4 round trip)
+        assert np.abs(im1[0].astype(int) - raw[0].astype(int)).mean() < 2.0
         return np.repeat(video[None], len(im1), 0)
 
-    cfg = dp.PolicyConfig(width=W, height=H, samples=1)
-    from dreamitate_jax.sim import tools
-    from dreamitate_jax.tracking.mesh import load_mesh
-
     mesh = load_mesh(tools.tool_mesh_path("pusher"), "m")
-    policy = dp.DreamitatePolicy(cfg, generate_fn, dp.make_track_fn(mesh, dp.tool_rgb("pusher"), TRACK))
+    track = dp.make_track_fn(mesh, dp.tool_rgb("pusher"), TRACK)
 
-    ecfg = ev.EvalConfig(trials=1, seed=SEED, samples=1, chunks=1, resample=0, backend="c", camera_size=(W, H), figures=1,
-                         videos=1, progress=False)
-    res = ev.evaluate(policy, ecfg, tmp_path, log=lambda *a: None)
-    assert calls == [1]
+    def track_fn(frames1, frames2, rig, background1, background2):
+        res = track(frames1, frames2, rig, background1, background2)
+        inputs = dict(frames1=np.array(frames1), frames2=np.array(frames2), rig=rig, mesh=mesh,
+                      tool_rgb=dp.tool_rgb("pusher"), config=TRACK, background1=np.array(background1),
+                      background2=np.array(background2))
+        tracked.append((inputs, jax.tree_util.tree_map(np.asarray, res)))
+        return res
+
+    cfg = dp.PolicyConfig(width=W, height=H, samples=1)
+    policy = dp.DreamitatePolicy(cfg, generate_fn, track_fn)
+    ecfg = ev.EvalConfig(trials=1, seed=SEED, samples=1, chunks=1, resample=0, backend="c", camera_size=(W, H),
+                         figures=1, videos=1, progress=False)
+    res = ev.evaluate(policy, ecfg, root / "eval", log=lambda *a: None)
+    return dict(W=W, H=H, seed=SEED, video=video, T_true=T_true, demo=demo, calls=calls, tracked=tracked, res=res,
+                out=root / "eval", video_path=vp)
+
+
+@pytest.mark.slow
+def test_known_good_video_is_tracked_and_executed(known_good):
+    """The demonstrator's own push, rendered by MuJoCo at the model resolution (through mp4), is
+    injected as the generated video; the policy tracks it, the harness executes it on the robot
+    (C MuJoCo) and scores it. Reference: the true (demonstrated) trajectory executed directly on
+    the robot (``execute_c``) and scored with the scene's metric."""
+    from dreamitate_jax import evaluate as ev
+    from dreamitate_jax.sim import execute as ex
+    from dreamitate_jax.sim.demonstrator import scene_key
+    from dreamitate_jax.sim.tasks import push_shape as ps
+
+    kg = known_good
+    W, H, SEED, T_true, demo, res, out = kg["W"], kg["H"], kg["seed"], kg["T_true"], kg["demo"], kg["res"], kg["out"]
+    rig = StereoRig.paper_default().crop_resize(W, H)
+    assert demo.success
+    sc = ps.make_scene(scene_key(ev.trial_seed(SEED, 0)), "test", rig=rig)
+    assert sc.meta["shape"] == demo.scene.meta["shape"]
+    assert kg["calls"] == [1] and len(kg["tracked"]) == 1
     assert res["skipped_plans"] == 0, res["flagged"]
     # the plan itself: the tracked world trajectory (as executed) against the truth
-    plan = np.load(tmp_path / "trials" / "trial_00000.npz")
+    plan = np.load(out / "trials" / "trial_00000.npz")
     assert bool(plan["r0_c0_usable"])
     err = np.linalg.norm(plan["r0_c0_T_world_tool"][:, :3, 3] - T_true[:, :3, 3], axis=-1)
     assert np.median(err) < 0.01, err
@@ -292,5 +342,74 @@ def test_known_good_video_is_tracked_and_executed(tmp_path):
     assert ref[:, 0].min() > start + 0.2  # the true push does move the shape towards the target
     assert ref[:, 0].min() - 0.1 < got["iou"] < ref[:, 0].max() + 0.1, (got, ref)
     assert got["rot_err_deg"] < ref[:, 1].max() + 6.0, (got, ref)
-    assert (tmp_path / "videos" / "trial_00000.mp4").is_file()
-    assert (tmp_path / "figures" / "trial_00000.png").is_file()
+    assert (out / "videos" / "trial_00000.mp4").is_file()
+    assert (out / "figures" / "trial_00000.png").is_file()
+
+
+@pytest.mark.slow
+def test_track_cli_recovers_known_poses(known_good, tmp_path, capsys, monkeypatch):
+    """``dreamitate track`` on the known-good packed video (the mp4 above, with its rig,
+    video.json and the two input images the harness observed) recovers the demonstrated poses,
+    in camera 1 and in the robot base. Tracking is a pure function of its inputs: when the CLI
+    hands the tracker exactly (bit for bit) the arrays the policy's tracker call above got, that
+    call's result is reused; any difference in what the CLI reads makes it track for real."""
+    import cv2
+
+    from dreamitate_jax import cli
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.sim.tasks import push_shape as ps
+    from dreamitate_jax.tracking import track as track_mod
+
+    kg = known_good
+    T_world = kg["T_true"]
+    inputs, result = kg["tracked"][0]
+    rig = inputs["rig"]  # the model-resolution rig the harness gave the policy
+    gen = tmp_path / "gen"
+    gen.mkdir()
+    vp = gen / "video.mp4"
+    vp.write_bytes(kg["video_path"].read_bytes())
+    rig.save(gen / "video.rig.json")
+    names = ["video.cam1.png", "video.cam2.png"]
+    for name, im in zip(names, (inputs["background1"], inputs["background2"])):
+        cv2.imwrite(str(gen / name), im[..., ::-1])
+    (gen / "video.json").write_text(json.dumps(dict(num_frames=25, split=13, fps=6, inputs=names)))
+
+    real = track_mod.track_stereo_video
+    reused = []
+
+    def track_stereo_video(frames1, frames2, rig, mesh, tool_rgb=None, *, config=None, background1=None,
+                           background2=None, meshes=None):
+        got = dict(frames1=frames1, frames2=frames2, rig=rig, mesh=mesh, tool_rgb=tool_rgb, config=config,
+                   background1=background1, background2=background2)
+        if meshes is None and all(_same_inputs(got[k], inputs[k]) for k in inputs):
+            reused.append(True)
+            return result
+        return real(frames1, frames2, rig, mesh, tool_rgb, config=config, background1=background1,
+                    background2=background2, meshes=meshes)
+
+    monkeypatch.setattr(track_mod, "track_stereo_video", track_stereo_video)
+    # camera 1 in the UR5e base frame: T_base_cam1 = inv(T_world_base) @ T_world_cam1
+    T_base_cam1 = np.linalg.inv(ps.UR5E_BASE) @ np.asarray(rig.T_world_cam1, np.float64)
+    (tmp_path / "base.json").write_text(json.dumps({"T_base_cam1": T_base_cam1.tolist()}))
+    out = tmp_path / "traj.npz"
+    rgb = ",".join(str(int(round(255 * c))) for c in tools.tool_spec("pusher").rgba[:3])
+    rc = cli.main(["track", "--video", str(vp), "--rig", str(gen / "video.rig.json"),
+                   "--mesh", str(tools.tool_mesh_path("pusher")), "--units", "m", "--out", str(out),
+                   "--tool-rgb", rgb, "--base-extrinsic", str(tmp_path / "base.json")])
+    assert rc == 0, capsys.readouterr().err
+    print("tracker result reused:", bool(reused))
+    z = np.load(out)
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert z["T_cam1_tool"].shape == (12, 4, 4) and z["valid"].shape == (12,) and doc["frames"] == 12
+    np.testing.assert_allclose(z["time_s"], (np.arange(12) + 1) / 6.0)
+    valid = z["valid"]
+    assert valid.sum() >= 8, z["score"]
+    T_c1_true = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
+    err_c1 = np.linalg.norm(z["T_cam1_tool"][valid, :3, 3] - T_c1_true[valid, :3, 3], axis=-1)
+    assert np.median(err_c1) < 0.008, err_c1
+    # the base-frame trajectory against the truth expressed in the robot base directly
+    T_base_true = np.linalg.inv(ps.UR5E_BASE)[None] @ T_world
+    err_b = np.linalg.norm(z["T_base_tool"][valid, :3, 3] - T_base_true[valid, :3, 3], axis=-1)
+    np.testing.assert_allclose(err_b, err_c1, atol=1e-6)  # a rigid change of frame keeps the errors
+    np.testing.assert_allclose(np.asarray(doc["T_base_tool"]), z["T_base_tool"], atol=1e-5)
+    assert doc["background2"] == "input image"

@@ -36,7 +36,7 @@ def test_vmap_equals_loop():
         T[:, :3, 3] = rng.uniform([-0.15, -0.1, 0.2], [0.15, 0.1, 0.3]) + np.linspace(0, 0.02, 3)[:, None]
         trajs.append(T[None])
     trajs = jnp.asarray(np.stack(trajs), jnp.float32)  # (64, 1, 3, 4, 4)
-    d0 = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[datas[i // 16] for i in range(64)])
+    d0 = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[datas[i // 16] for i in range(64)])
     cfg = ex.ExecConfig(waypoint_hz=50.0, settle_s=0.0, approach_s=0.02, ik=ik.IKConfig(iterations=30, restarts=0))
     run = ex.make_executor(h, mj.opt.timestep, cfg)
 
@@ -47,8 +47,11 @@ def test_vmap_equals_loop():
 
     qv, ev, sv = jax.jit(jax.vmap(trial))(d0, trajs)
     single = jax.jit(trial)
+    # the trials are sliced on the host (d0 is numpy): indexing device arrays eagerly compiles a
+    # gather per leaf shape (~140 tiny programs); ``single`` sees the same shapes and dtypes
+    trajs_np = np.asarray(trajs)
     for i in range(64):
-        q1, e1, s1 = single(jax.tree_util.tree_map(lambda a: a[i], d0), trajs[i])
+        q1, e1, s1 = single(jax.tree_util.tree_map(lambda a: a[i], d0), trajs_np[i])
         np.testing.assert_allclose(np.asarray(qv[i]), np.asarray(q1), atol=2e-5)
         np.testing.assert_allclose(np.asarray(ev[i]), np.asarray(e1), atol=1e-6)
         assert float(sv[i]) == float(s1)

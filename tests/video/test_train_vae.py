@@ -8,6 +8,14 @@ from dreamitate_jax.video import vae as V
 
 VCFG = V.VAEConfig(block_out_channels=(8, 8), layers_per_block=1, latent_channels=4, norm_num_groups=8)
 
+# jitted once at module scope (one XLA program each instead of op-by-op dispatch, which compiles a
+# small program per primitive and shape); the functions and their results are the same
+init_params = jax.jit(V.init_params, static_argnums=0, static_argnames=("image_hw", "frames"))
+init_vae_state = jax.jit(TV.init_vae_state, static_argnums=(0, 2))
+vae_loss = jax.jit(TV.vae_loss, static_argnums=(1, 4))
+encode = jax.jit(V.encode, static_argnums=1)
+decode = jax.jit(V.decode, static_argnums=1)
+
 
 def _clip(seed=0, b=2, t=4, h=16, w=16):
     rng = np.random.default_rng(seed)
@@ -16,18 +24,18 @@ def _clip(seed=0, b=2, t=4, h=16, w=16):
 
 
 def test_loss_terms_match_analytic():
-    params = V.init_params(VCFG, jax.random.PRNGKey(1), image_hw=(4, 4), frames=1)
+    params = init_params(VCFG, jax.random.PRNGKey(1), image_hw=(4, 4), frames=1)
     fr = _clip()
     key = jax.random.PRNGKey(3)
     cfg = TV.VAETrainConfig(kl_weight=0.0, grad_weight=0.0, decode_chunk=None)
-    _, m = TV.vae_loss(params, VCFG, fr, key, cfg)
+    _, m = vae_loss(params, VCFG, fr, key, cfg)
     # recompute the reconstruction from the same posterior sample, by hand in numpy
     x = fr.astype(np.float64) / 127.5 - 1.0
-    mean, logvar = V.encode(params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:]), jnp.float32))
+    mean, logvar = encode(params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:]), jnp.float32))
     mean, logvar = np.asarray(mean, np.float64), np.asarray(logvar, np.float64)
     eps = np.asarray(jax.random.normal(key, mean.shape), np.float64)
     z = mean + np.exp(logvar / 2) * eps
-    xh = np.asarray(V.decode(params, VCFG, jnp.asarray(z.reshape((2, 4) + z.shape[1:]), jnp.float32)), np.float64)
+    xh = np.asarray(decode(params, VCFG, jnp.asarray(z.reshape((2, 4) + z.shape[1:]), jnp.float32)), np.float64)
     np.testing.assert_allclose(float(m["l1"]), np.abs(xh - x).mean(), rtol=1e-4)
     gh = np.abs(np.diff(xh, axis=2) - np.diff(x, axis=2)).mean()
     gw = np.abs(np.diff(xh, axis=3) - np.diff(x, axis=3)).mean()
@@ -42,7 +50,7 @@ def test_loss_terms_match_analytic():
 
 def test_training_reduces_reconstruction_error_and_scale_whitens():
     cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=5, steps=60, decode_chunk=2)
-    state = TV.init_vae_state(VCFG, jax.random.PRNGKey(0), cfg)
+    state = init_vae_state(VCFG, jax.random.PRNGKey(0), cfg)
     step = TV.make_vae_step(VCFG, cfg)
     fr = jnp.asarray(_clip(1))
     l1 = []
@@ -52,5 +60,5 @@ def test_training_reduces_reconstruction_error_and_scale_whitens():
     assert np.mean(l1[-5:]) < 0.5 * np.mean(l1[:3]), (l1[:3], l1[-5:])
     scale = TV.latent_scale(state.params, VCFG, [np.asarray(fr)])
     x = np.asarray(fr, np.float32) / 127.5 - 1
-    mean, _ = V.encode(state.params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:])))
+    mean, _ = encode(state.params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:])))
     np.testing.assert_allclose(np.std(np.asarray(mean, np.float64) * scale), 1.0, rtol=1e-3)
