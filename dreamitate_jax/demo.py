@@ -34,8 +34,9 @@ def run_demo(out_dir: str = "out/demo", seed: int = 0, checkpoint: str | None = 
 
     ck = Path(checkpoint) if checkpoint is not None else default_checkpoint()
     if not ck.is_dir():
-        raise ValueError(f"checkpoint folder {ck} is missing: the demo needs the small push-shape model "
-                         f"({DEFAULT_CHECKPOINT}, shipped with the repository; or pass --checkpoint DIR)")
+        if checkpoint is not None:
+            raise ValueError(f"--checkpoint: folder {ck} is missing")
+        return run_oracle_demo(out_dir, seed, trials, progress)
     t0 = time.time()
     print(f"[demo] loading {ck}")
     policy, info = load_policy(str(ck), "push_shape", steps=steps)
@@ -57,4 +58,48 @@ def run_demo(out_dir: str = "out/demo", seed: int = 0, checkpoint: str | None = 
     print(f"[demo] pictures: {', '.join(str(p) for p in figs) or 'none'}")
     print(f"[demo] videos: {', '.join(str(p) for p in vids) or 'none'}")
     print(f"[demo] done in {time.time() - t0:.0f} s")
+    return 0
+
+
+def run_oracle_demo(out_dir: str, seed: int, trials: int, progress: bool = True, width: int = 192,
+                    height: int = 112) -> int:
+    """The loop behind the generator when no trained model is present: each test scene's oracle
+    dream (the demonstrator's own video of it, :mod:`dreamitate_jax.policy.oracle`) goes through
+    the policy's tracking, fusion, checks and the robot's execution, scored by the task metric.
+    Printed and written as "oracle dreams" -- an ablation, not the model's result."""
+    from . import evaluate as ev
+    from .policy import dreamitate as dp
+    from .policy.oracle import demonstration_clip, oracle_generate_fn
+    from .sim import tools
+    from .tracking.mesh import load_mesh
+
+    t0 = time.time()
+    print(f"[demo] no trained video model at {DEFAULT_CHECKPOINT} (it is trained on a GPU by "
+          "experiments/train_small_push.py).\n[demo] Running the loop behind the generator with ORACLE DREAMS: each "
+          "scene's stereo video is the human-like demonstrator's own push, rendered by MuJoCo; tracking, fusion, "
+          "IK, execution and scoring are the real ones.")
+    cfg = dp.PolicyConfig(width=width, height=height, samples=1)
+    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"),
+                             dp.default_track_config(width, height))
+    out, done, s = Path(out_dir), 0, seed
+    while done < trials and s < seed + 4 * trials:  # scenes the demonstrator can solve (some have no push plan)
+        try:
+            video, _, demo = demonstration_clip(ev.trial_seed(s, 0), width, height)
+        except RuntimeError as e:
+            print(f"  scene of seed {s}: skipped, no oracle dream ({e})")
+            s += 1
+            continue
+        policy = dp.DreamitatePolicy(cfg, oracle_generate_fn(video), track)
+        ecfg = ev.EvalConfig(task="push_shape", split="test", trials=1, seed=s, samples=1, chunks=1,
+                             resample=0, backend="c", camera_size=(width, height), target_overlay=False,
+                             figures=1, videos=1, progress=progress)
+        res = ev.evaluate(policy, ecfg, out / f"seed_{s}", checkpoint="oracle:demonstrator")
+        t = res["per_trial"][0]
+        print(f"  seed {s} ({t['shape']}; the demonstrator itself reached IoU {demo.metrics['iou']:.3f}): robot IoU "
+              f"{t['start_iou']:.3f} -> {t['iou']:.3f}, rotation error {t['rot_err_deg']:.1f} deg"
+              + ("" if not res["flagged"] else f", flagged: {res['flagged'][0]['reason']}"))
+        done, s = done + 1, s + 1
+    print(f"[demo] pictures: {', '.join(str(p) for p in sorted(out.glob('seed_*/figures/*.png'))) or 'none'}")
+    print(f"[demo] videos: {', '.join(str(p) for p in sorted(out.glob('seed_*/videos/*.mp4'))) or 'none'}")
+    print(f"[demo] done in {time.time() - t0:.0f} s (oracle dreams: not the video model's result)")
     return 0

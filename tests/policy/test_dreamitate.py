@@ -195,33 +195,10 @@ TRACK = dp.default_track_config(192, 112)
 
 
 def demonstration_clip(scene_seed, W, H):
-    """The human-like demonstrator's push on the scene of ``scene_seed`` (no hand), rendered by
-    MuJoCo at 6 fps at ``W x H`` and packed as the video model packs (frame 0 = camera-1 empty
-    scene, 12 camera-1 frames, 12 camera-2 frames; the 12th repeats the 11th, as the clip
-    pipeline pads a 12-frame recording). Returns (video (25, H, W, 3), T_world_tool (12, 4, 4),
-    DemoResult)."""
-    from dreamitate_jax.sim import demonstrator as dm
-    from dreamitate_jax.sim import render
+    from dreamitate_jax.policy.oracle import demonstration_clip as clip
 
-    rig = StereoRig.paper_default().crop_resize(W, H)
-    state, v1, v2 = {}, [], []
-
-    def hook(m):
-        state["r"] = render.Renderer(m, W, H)
-
-    def on_frame(m, d, i):
-        v1.append(state["r"].render(d, "cam1", depth=False, seg=False)["rgb"])
-        v2.append(state["r"].render(d, "cam2", depth=False, seg=False)["rgb"])
-
-    try:
-        res = dm.run_demonstration("push_shape", scene_seed, "test", rig=rig, cfg=dm.DemoConfig(fps=6.0, hand=False),
-                                   on_frame=on_frame, model_hook=hook)
-    finally:
-        state["r"].close()
+    video, T, res = clip(scene_seed, W, H)
     assert res.n_frames == 12
-    pad = lambda v: v[1:] + v[-1:]
-    video = np.stack([v1[0]] + pad(v1) + pad(v2))
-    T = np.concatenate([res.T_world_tool[1:], res.T_world_tool[-1:]], 0)
     return video, T, res
 
 

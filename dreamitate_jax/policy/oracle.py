@@ -1,0 +1,62 @@
+"""Oracle dreams: the human-like demonstrator's own video of a scene, packed as the video model
+packs its output -- the upper bound of the pipeline behind the generator.
+
+Feeding these clips to :class:`dreamitate_jax.policy.dreamitate.DreamitatePolicy` (as its
+``generate_fn``) measures everything the policy does after generation -- tracking, fusion, the
+camera-to-world transform, the checks, IK and execution -- on the video a perfect generator
+would dream (the demonstrator's push of that very scene). It is an ablation, not the policy:
+results from it are reported as "oracle dreams", never as the model's.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import StereoRig
+
+__all__ = ["demonstration_clip", "oracle_generate_fn"]
+
+
+def demonstration_clip(scene_seed: int, width: int, height: int, split: str = "test", task: str = "push_shape",
+                       hand: bool = False):
+    """The demonstrator on the scene of ``scene_seed`` / ``split``, rendered by MuJoCo at 6 fps at
+    ``width x height`` and packed (frame 0 = camera-1 empty scene, 12 camera-1 frames, 12 camera-2
+    frames; the 12th repeats the 11th, as the clip pipeline pads a 12-frame recording).
+    Returns ``(video (25, H, W, 3) uint8, T_world_tool (12, 4, 4), DemoResult)``."""
+    from ..sim import demonstrator as dm
+    from ..sim import render
+
+    rig = StereoRig.paper_default().crop_resize(width, height)
+    state, v1, v2 = {}, [], []
+
+    def hook(m):
+        state["r"] = render.Renderer(m, width, height)
+
+    def on_frame(m, d, i):
+        v1.append(state["r"].render(d, "cam1", depth=False, seg=False)["rgb"])
+        v2.append(state["r"].render(d, "cam2", depth=False, seg=False)["rgb"])
+
+    try:
+        res = dm.run_demonstration(task, scene_seed, split, rig=rig, cfg=dm.DemoConfig(fps=6.0, hand=hand),
+                                   on_frame=on_frame, model_hook=hook)
+    finally:
+        if "r" in state:
+            state["r"].close()
+    if res.n_frames != 12:
+        raise ValueError(f"demonstration_clip: expected a 12-frame (2 s at 6 fps) demonstration, got {res.n_frames}")
+    pad = lambda v: v[1:] + v[-1:]
+    video = np.stack([v1[0]] + pad(v1) + pad(v2))
+    T = np.concatenate([res.T_world_tool[1:], res.T_world_tool[-1:]], 0)
+    return video, T, res
+
+
+def oracle_generate_fn(video: np.ndarray):
+    """A ``generate_fn`` (images1, images2, keys) -> (B, 25, H, W, 3) that returns ``video`` for
+    every clip of the batch (one scene's oracle dream)."""
+    video = np.asarray(video)
+
+    def generate_fn(images1, images2, keys):
+        if tuple(np.shape(images1)[1:3]) != video.shape[1:3]:
+            raise ValueError(f"oracle: observation {np.shape(images1)[1:3]} vs dream {video.shape[1:3]} size")
+        return np.repeat(video[None], len(images1), 0)
+
+    return generate_fn
