@@ -199,8 +199,9 @@ def test_train_video_cli_rejects_bad_arguments(tmp_path):
 
 
 def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
-    """--vae (a trained VAE pack stays frozen), --max-seconds (stops with a checkpoint; a rerun
-    resumes), --export (a loadable bf16 model pack of the trained weights)."""
+    """--vae (a trained VAE pack stays frozen), --max-seconds (stops with a checkpoint; resuming
+    from a checkpoint is the SIGKILL test's), --export (a loadable bf16 model pack of the
+    trained weights)."""
     import dataclasses
 
     import ml_dtypes
@@ -217,13 +218,13 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
     MP.save_pack(tmp_path / "vae", dataclasses.replace(base, vae=vcfg), {"vae": vae_params}, dtype="float32")
     args = ["--task", "push_shape", "--config", "tiny", "--data", str(data), "--out", str(tmp_path / "run"),
             "--vae", str(tmp_path / "vae"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "100",
-            "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "1e-2",
+            "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "0.05",
             "--compilation-cache", str(tmp_path / "xla")]
-    assert train_cli.main(args + ["--max-seconds", "0"]) == 0
+    # one run: stops after its first step (--max-seconds 0) with a checkpoint, then exports
+    assert train_cli.main(args + ["--max-seconds", "0", "--export", str(tmp_path / "pack")]) == 0
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
-    assert train_cli.main(args + ["--export", str(tmp_path / "pack")]) == 0
     cfg, params, info = MP.load_model(tmp_path / "pack")
-    assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 3 and info["task"] == "push_shape"
+    assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 1 and info["task"] == "push_shape"
     for k, v in flatten_params(vae_params).items():  # frozen: exactly the given VAE (bf16-stored)
         ref = np.asarray(v).astype(ml_dtypes.bfloat16).astype(np.float32)
         np.testing.assert_array_equal(np.asarray(flatten_params(params["vae"])[k]), ref, err_msg=k)
