@@ -43,12 +43,13 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 import numpy as np
+
+from .camera import atomic_write_bytes
 
 __all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "hide_arm_geoms",
            "push_target_overlay",
@@ -217,23 +218,10 @@ def render_tool_clip(scene, T_world_tool, split: int = 13):
     return np.stack([bg[0]] + v1 + v2), np.stack(bg)
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _atomic_json(path: Path, obj) -> None:
-    _atomic_bytes(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
@@ -241,7 +229,7 @@ def _atomic_npz(path: Path, **arrays) -> None:
 
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _json_default(o):
@@ -294,8 +282,6 @@ class _Trial:
     """Host-side state of one trial: its scene, models, rollout states and records."""
 
     def __init__(self, index, scene, adapter, overlay_on: bool):
-        import mujoco
-
         from .sim import execute as ex
 
         self.index, self.scene = index, scene
@@ -619,7 +605,7 @@ def _finish_trial(tr: _Trial, cfg: EvalConfig, fp: str, out: Path, policy) -> di
     best_r = int(np.argmax(rec.get("rollout_iou", [0.0])))
     if tr.index < cfg.figures:
         png = make_figure(tr, best_r, policy)
-        _atomic_bytes(out / "figures" / f"trial_{tr.index:05d}.png", png)
+        atomic_write_bytes(out / "figures" / f"trial_{tr.index:05d}.png", png)
         rec["figure"] = f"figures/trial_{tr.index:05d}.png"
     if tr.index < cfg.videos and tr.qpos_chunks[best_r]:
         from .data.video_io import write_video
@@ -696,8 +682,6 @@ def make_figure(tr: _Trial, r: int, policy) -> bytes:
     the planned (blue) and executed (green) tool paths of rollout ``r`` projected; right, the
     generated stereo video of its first plan (camera 1 top, camera 2 bottom, every 3rd step)."""
     import cv2
-
-    from .sim.tasks import push_shape as ps
 
     rig = tr.scene.rig
     img = tr.inputs0[0].copy()

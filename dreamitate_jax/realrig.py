@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import StereoRig, atomic_write_text, crop_resize_image
+from .camera import StereoRig, atomic_write_bytes, atomic_write_text, crop_resize_image
 
 
 def read_image_rgb(path) -> np.ndarray:
@@ -110,7 +110,7 @@ def generate_from_images(cam1: str, cam2: str, rig_path: str, checkpoint: str, o
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(im[..., ::-1]))
         if not ok:
             raise ValueError(f"{p}: PNG encoding failed")
-        _atomic_bytes(p, buf.tobytes())
+        atomic_write_bytes(p, buf.tobytes())
         inputs.append(p.name)
     info_out = {"video": out.name, "rig": out.with_suffix(".rig.json").name, "inputs": inputs,
                 "num_frames": cfg.num_frames, "split": cfg.split, "fps": fps, "size": list(size), "steps": steps,
@@ -121,22 +121,6 @@ def generate_from_images(cam1: str, cam2: str, rig_path: str, checkpoint: str, o
     return info_out
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    import os
-    import tempfile
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # ----------------------------------------------------------------------------- dreamitate track
@@ -282,6 +266,6 @@ def track_video(video: str, rig_path: str, mesh_path: str, units: str, out: str,
         doc["T_base_cam1"] = T_base_cam1.tolist()
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    _atomic_bytes(out, buf.getvalue())
+    atomic_write_bytes(out, buf.getvalue())
     atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=1))
     return doc

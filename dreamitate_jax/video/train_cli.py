@@ -215,12 +215,6 @@ def write_samples(out_dir: Path, step: int, params, pcfg, cond_images, fps: floa
     return paths
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name("." + path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 # ----------------------------------------------------------------------------- main
 
 
@@ -240,6 +234,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
+    from dreamitate_jax.camera import atomic_write_text
     from dreamitate_jax.data.clips import task_spec
     from dreamitate_jax.data.loader import ClipLoader
     from dreamitate_jax.video import checkpoint as C
@@ -340,7 +335,7 @@ def main(argv=None) -> int:
         state = S.shard_tree(state, mesh)
     start = int(jax.device_get(state.step))
     if is_main:
-        _atomic_text(out / "config.json", cfg_json)
+        atomic_write_text(out / "config.json", cfg_json)
         n_tr, n_fr = T.count_leaves(state.params), T.count_leaves(state.frozen)
         print(f"train-video: task={tcfg.task} config={args.config} {width}x{height} batch={tcfg.batch_size} "
               f"lr={tcfg.lr} steps={tcfg.steps} trainable={trainable} ({n_tr:,} trainable / {n_fr:,} frozen params) "
