@@ -46,9 +46,9 @@ def main(argv=None) -> int:
     from dreamitate_jax.data import episode as ep
     from dreamitate_jax.data.clips import task_spec
     from dreamitate_jax.data.loader import ClipLoader
+    from dreamitate_jax.policy import dreamitate as dp
     from dreamitate_jax.sim import tools
-    from dreamitate_jax.tracking.mesh import make_mesh
-    from dreamitate_jax.tracking.track import prepare_meshes, TrackConfig, track_stereo_video
+    from dreamitate_jax.tracking.mesh import load_mesh
     from dreamitate_jax.video import modelpack as MP
     from dreamitate_jax.video import pipeline as P
     from dreamitate_jax.video.train_cli import _strip
@@ -75,11 +75,8 @@ def main(argv=None) -> int:
     vids = np.concatenate(vids)
     gen_s = time.time() - t0
 
-    tm = tools.tool_mesh("pusher")
-    mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name="pusher")
-    tcfg = TrackConfig()
-    meshes = prepare_meshes(mesh, tcfg)
-    rgb = tools.tool_spec("pusher").rgba[:3]
+    # the policy's tracker (settings for frames of this size)
+    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), size=(w, h))
     s = cfg.split
     rows, t1 = [], time.time()
     for i, path in enumerate(paths):
@@ -88,7 +85,7 @@ def main(argv=None) -> int:
         vid = vids[i]
         f1 = np.concatenate([vid[:1], vid[1:s]])  # frame 0 = the scene (background)
         f2 = np.concatenate([cond[i, 1][None], vid[s:]])
-        tr = track_stereo_video(f1, f2, rig, mesh, tool_rgb=rgb, meshes=meshes, config=tcfg)
+        tr = track(f1, f2, rig, f1[0], f2[0])
         valid = np.asarray(tr.valid)[1:]
         idx = arr["source_index"][i, 1:s]  # source frame of each tracked step
         T_w_c1 = np.asarray(rig.T_world_cam1)
