@@ -71,14 +71,19 @@ def _rig(size):
 
 def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed: int = 0, fps: float = 30.0,
                 size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, hand: bool = True,
-                target_overlay: bool = True) -> dict:
+                target_overlay: bool = True, steps: int = 1) -> dict:
     """Record episode ``index`` into ``out/ep_<index>`` (skipped if it exists). Returns a summary
     dict(index, path, success, attempts, seed, seconds, skipped).
 
     push-shape: with ``target_overlay`` (default, the paper's Appendix C) the object's final
     pose is blended as a grey mask into every frame of both views
     (:func:`dreamitate_jax.sim.tasks.push_shape.target_overlay`) -- how the model learns where
-    the goal is; ``extra.target_overlay`` records the pose."""
+    the goal is; ``extra.target_overlay`` records the pose.
+
+    ``steps`` > 1 (push-shape): a multi-step demonstration (``DemoConfig.steps``): up to
+    ``steps`` pushes of one clip duration each, re-planned from where the shape lies;
+    ``extra.clip_starts_s`` lists each recorded step's start, and the clip pipeline makes one
+    training clip per step (:func:`dreamitate_jax.data.clips.clip_starts`)."""
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     from dreamitate_jax.data.episode import EpisodeWriter, make_tool_poses
     from dreamitate_jax.sim import demonstrator as dm
@@ -90,7 +95,7 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
         return dict(index=index, path=str(path), skipped=True, success=None, attempts=0, seed=None, seconds=0.0)
     rig = _rig(size)
     w, h = int(size[0]), int(size[1])
-    cfg = dm.DemoConfig(fps=float(fps), hand=hand)
+    cfg = dm.DemoConfig(fps=float(fps), hand=hand, steps=int(steps))
     # Find the first attempt whose demonstration succeeds without rendering (physics does not
     # depend on rendering, so the rendered rerun is the same demonstration), then record it.
     chosen, err = None, None
@@ -145,6 +150,12 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
                      tool=tool, tool_visible_from_frame=1,
                      metrics={k: v for k, v in res.metrics.items() if k != "choices"},
                      choices=res.metrics.get("choices"))
+        if int(steps) > 1:
+            from dreamitate_jax.data.clips import task_spec
+
+            window = task_spec(task).clip_duration_s
+            extra["clip_starts_s"] = [round(k * window, 6) for k in range(int(steps))
+                                      if round(k * window * fps) <= res.n_frames - 2]
         if overlay:
             extra["target_overlay"] = dict(pose=[float(v) for v in res.metrics["final_pose"]],
                                            alpha=ps.TARGET_ALPHA, grey=ps.TARGET_GREY, source="final object pose")
@@ -160,7 +171,7 @@ def _worker(args):
 
 def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: int = 0, workers: int | None = None,
             fps: float = 30.0, size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, progress: bool = True,
-            hand: bool = True, target_overlay: bool = True) -> list[dict]:
+            hand: bool = True, target_overlay: bool = True, steps: int = 1) -> list[dict]:
     """Record episodes ``0 .. episodes - 1`` of ``task`` / ``split`` into ``out`` (see the module
     docstring). ``workers``: processes (default: the cores; 0 or 1 runs in this process).
     Returns the per-episode summaries (sorted by index)."""
@@ -176,6 +187,8 @@ def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: 
         raise ValueError(f"--split: expected train or test, got {split!r}")
     if int(episodes) < 1:
         raise ValueError(f"--episodes: must be >= 1, got {episodes}")
+    if int(steps) < 1 or (int(steps) > 1 and task != "push_shape"):
+        raise ValueError(f"--steps: expected 1 (or >= 1 for push_shape), got {steps} for {task}")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"--fps: must be positive, got {fps}")
     size = parse_size(f"{size[0]}x{size[1]}")
@@ -186,7 +199,8 @@ def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: 
     done = [dict(index=i, path=str(out / episode_name(i)), skipped=True, success=None, attempts=0, seed=None,
                  seconds=0.0) for i in range(int(episodes)) if i not in set(todo)]
     jobs = [dict(task=task, split=split, index=i, out=str(out), seed=seed, fps=fps, size=size,
-                 max_attempts=max_attempts, hand=hand, target_overlay=target_overlay) for i in todo]
+                 max_attempts=max_attempts, hand=hand, target_overlay=target_overlay, steps=int(steps))
+            for i in todo]
     n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
     n_workers = max(1, min(n_workers, len(jobs))) if jobs else 1
     bar = None
@@ -231,6 +245,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-hand", action="store_true", help="render without the hand and forearm")
     p.add_argument("--no-target-overlay", action="store_true",
                    help="push-shape: do not blend the final object pose as a grey target mask into the videos")
+    p.add_argument("--steps", type=int, default=1,
+                   help="push-shape: up to this many pushes of one clip duration per episode (multi-step "
+                        "demonstrations, one training clip per step; default 1)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     task = a.task.replace("-", "_")
@@ -241,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         n = PAPER_SIZES[task] if a.paper_size else a.episodes
         res = collect(task, a.split, n, a.out, seed=a.seed, workers=a.workers, fps=a.fps, size=size,
                       max_attempts=a.max_attempts, progress=not a.no_progress, hand=not a.no_hand,
-                      target_overlay=not a.no_target_overlay)
+                      target_overlay=not a.no_target_overlay, steps=a.steps)
     except ValueError as e:
         print(f"dreamitate collect: error: {e}", file=sys.stderr)
         return 2

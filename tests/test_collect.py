@@ -123,3 +123,25 @@ def test_cli_arguments():
     assert col.main(["--task", "push-shape", "--episodes", "1", "--out", "/nonexistent/x", "--size", "7x7"]) == 2
     assert col.PAPER_SIZES == {"rotation": 371, "scooping": 368, "sweeping": 356, "push_shape": 727}
     assert col.episode_seed(0, 1) != col.episode_seed(0, 2) and col.episode_seed(0, 1) == col.episode_seed(0, 1)
+
+
+def test_multi_step_push_collect_gives_one_clip_per_step(tmp_path):
+    from dreamitate_jax.data import clips, loader as ld
+    from dreamitate_jax.data.episode import open_episode
+
+    out = tmp_path / "ms"
+    (r,) = col.collect("push_shape", "train", 1, out, seed=1, workers=1, fps=6, size=(96, 56), progress=False,
+                       hand=False, steps=3)
+    e = read_episode(r["path"])
+    starts = e.meta.extra["clip_starts_s"]
+    assert len(starts) >= 2 and starts == [2.0 * k for k in range(len(starts))]
+    assert e.meta.n_frames > 12 * (len(starts) - 1)  # every listed step was recorded
+    assert e.meta.extra["choices"] and {c["step"] for c in e.meta.extra["choices"]} <= set(range(len(starts)))
+    for s in starts:  # each step's first frame shows the scene without the tool (a clip's frame 0)
+        assert not _yellow_mask(e.frames1[int(round(s * 6))]).any(), s
+    lo = ld.ClipLoader([r["path"]], width=48, height=28, batch_size=1, process_index=0, process_count=1)
+    assert lo.n_clips == len(starts)
+    c = clips.clip_from_episode(open_episode(r["path"]), None, 48, 28, start_s=starts[-1])
+    assert c.source_index[0] == int(round(starts[-1] * 6))
+    with pytest.raises(ValueError, match="--steps"):
+        col.collect("sweeping", "train", 1, tmp_path / "sw", steps=2, progress=False)

@@ -55,7 +55,7 @@ PAPER_RESOLUTION = (768, 448)  # (width, height)
 __all__ = [
     "N_FRAMES", "N_VIEW_FRAMES", "PAPER_RESOLUTION", "ClipSpec", "TASK_PRESETS", "task_spec",
     "Clip", "subsample_indices", "packing_layout", "crop_resize_frames", "pack_clip",
-    "clip_from_episode", "clip_intrinsics", "expand_cond",
+    "clip_from_episode", "clip_starts", "clip_intrinsics", "expand_cond",
 ]
 
 
@@ -127,15 +127,20 @@ class Clip(NamedTuple):
 
 
 def subsample_indices(
-    n_source: int, rec_fps: float, task_fps: float, n_view_frames: int = N_VIEW_FRAMES
+    n_source: int, rec_fps: float, task_fps: float, n_view_frames: int = N_VIEW_FRAMES,
+    start: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Source frames of one view: ``(n_view_frames + 1,)`` indices from frame 0 at ``task_fps``
-    and a validity mask (False where the video ended and the last frame is repeated).
+    """Source frames of one view: ``(n_view_frames + 1,)`` indices from frame ``start`` (0: the
+    paper's clip; a multi-step recording's later step starts later) at ``task_fps`` and a
+    validity mask (False where the video ended and the last frame is repeated).
 
-    ``idx_k = floor(k * rec_fps / task_fps + 0.5)``, k = 0..n_view_frames.
+    ``idx_k = start + floor(k * rec_fps / task_fps + 0.5)``, k = 0..n_view_frames.
     """
     if n_source < 2:
         raise ValueError(f"n_source: a clip needs at least 2 source frames, got {n_source}")
+    start = int(start)
+    if not 0 <= start <= n_source - 2:
+        raise ValueError(f"start: a clip must start in frames 0..{n_source - 2}, got {start}")
     if not (np.isfinite(rec_fps) and rec_fps > 0 and np.isfinite(task_fps) and task_fps > 0):
         raise ValueError(f"fps: rec_fps ({rec_fps}) and task_fps ({task_fps}) must be positive")
     if task_fps > rec_fps * (1 + 1e-9):
@@ -143,7 +148,7 @@ def subsample_indices(
             f"fps: the task fps {task_fps} exceeds the recording fps {rec_fps}; cannot sub-sample"
         )
     k = np.arange(n_view_frames + 1, dtype=np.float64)
-    ideal = np.floor(k * (float(rec_fps) / float(task_fps)) + 0.5).astype(np.int64)
+    ideal = start + np.floor(k * (float(rec_fps) / float(task_fps)) + 0.5).astype(np.int64)
     valid = ideal <= n_source - 1
     return np.minimum(ideal, n_source - 1), valid
 
@@ -234,11 +239,29 @@ def _has_distortion(dist) -> bool:
     return bool(np.any(np.abs(np.asarray(dist, np.float64)) > 0))
 
 
-def clip_from_episode(info, spec: ClipSpec | None, width: int, height: int, undistort: bool = True) -> Clip:
+def clip_starts(info) -> list[float]:
+    """Start times (s) of the clips an episode holds: ``meta.extra.clip_starts_s`` (a multi-step
+    push-shape recording: one clip per step, each starting with the tool out of view), else
+    ``[0.0]`` (the paper's one clip from frame 0)."""
+    extra = getattr(getattr(info, "meta", None), "extra", None) or {}
+    starts = extra.get("clip_starts_s", [0.0])
+    try:
+        out = [float(v) for v in starts]
+    except (TypeError, ValueError):
+        raise ValueError(f"{info.path}: meta.json extra.clip_starts_s must be a list of seconds, got {starts!r}")
+    dur = (info.n_frames - 1) / info.fps
+    if not out or any(not (0.0 <= v < dur) for v in out):
+        raise ValueError(f"{info.path}: meta.json extra.clip_starts_s {out} must lie in [0, {dur:.3f}) s")
+    return out
+
+
+def clip_from_episode(info, spec: ClipSpec | None, width: int, height: int, undistort: bool = True,
+                      start_s: float = 0.0) -> Clip:
     """Decode the frames a clip needs from an episode (an :class:`episode.EpisodeInfo` or a
     folder path) and pack them. ``spec=None`` takes the preset of the episode's task.
     With ``undistort`` (default), a rig with non-zero distortion has its frames undistorted
-    (OpenCV model, same camera matrix) before the crop."""
+    (OpenCV model, same camera matrix) before the crop.  ``start_s``: the clip's first frame
+    (one of :func:`clip_starts`; 0 is the paper's clip)."""
     from . import episode as ep
 
     if not isinstance(info, ep.EpisodeInfo):
@@ -247,7 +270,8 @@ def clip_from_episode(info, spec: ClipSpec | None, width: int, height: int, undi
         if info.meta is None:
             raise ValueError(f"{info.path}: no meta.json, so the task's clip spec must be given")
         spec = task_spec(info.meta.task)
-    idx, valid = subsample_indices(info.n_frames, info.fps, spec.fps)
+    start = int(round(float(start_s) * info.fps))
+    idx, valid = subsample_indices(info.n_frames, info.fps, spec.fps, start=start)
     f1, f2 = ep.read_episode_frames(info, idx)
     rig = info.rig
     if undistort:

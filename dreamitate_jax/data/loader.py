@@ -1,9 +1,11 @@
 """A deterministic, shuffled, batched, prefetching iterator over episodes -> packed clips.
 
-Order. Each episode gives one clip (the paper's: from its frame 0, see ``clips.py``). The
-loader walks an endless stream of episode positions; position ``j`` belongs to epoch
-``e = j // N`` (N episodes) and reads episode ``perm_e[j % N]`` where ``perm_e`` is a
-permutation drawn from ``numpy.random.default_rng([seed, e])`` (identity without shuffle).
+Order. Each episode gives one clip (the paper's: from its frame 0, see ``clips.py``), or one
+per step of a multi-step recording (``meta.extra.clip_starts_s``, :func:`clips.clip_starts`).
+The loader walks an endless stream of clip positions; position ``j`` belongs to epoch
+``e = j // N`` (N clips) and reads clip ``perm_e[j % N]`` where ``perm_e`` is a
+permutation drawn from ``numpy.random.default_rng([seed, e])`` (identity without shuffle);
+clips are numbered episode by episode, in order of start time.
 Global batch ``s`` holds positions ``s*B .. s*B + B - 1`` (batches may straddle an epoch
 boundary, so nothing is dropped and ``B > N`` works). Everything is a pure function of
 ``(seed, step)``: a loader started at ``start_step=k`` yields exactly the batches a loader
@@ -46,7 +48,8 @@ class Batch(NamedTuple):
     frames (B, 25, H, W, 3) uint8, cond_images (B, 2, H, W, 3) uint8, view (B, 25) int32,
     source_index (B, 25) int32, time_s (B, 25) float32, valid (B, 25) bool, fps_id (B,) int32,
     motion_bucket_id (B,) int32, K (B, 2, 3, 3) float32, T_world_cam (B, 2, 4, 4) float32,
-    episode_index (B,) int32, epoch (B,) int32, and with ``with_poses`` tool_T_cam1
+    episode_index (B,) int32, clip_start_s (B,) float32 (the clip's start in its episode),
+    epoch (B,) int32, and with ``with_poses`` tool_T_cam1
     (B, 25, K, 4, 4) float32.
     """
 
@@ -215,6 +218,8 @@ class ClipLoader:
                 k = kk
         self.infos = infos
         self.episodes = [i.path for i in infos]
+        # (episode index, start s) of every clip: one per episode, or one per recorded step
+        self.clips = [(k, t) for k, info in enumerate(infos) for t in clips_mod.clip_starts(info)]
         self.width, self.height = int(width), int(height)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
@@ -242,19 +247,26 @@ class ClipLoader:
         return len(self.infos)
 
     @property
+    def n_clips(self) -> int:
+        return len(self.clips)
+
+    @property
     def steps_per_epoch(self) -> float:
-        """Global steps per pass over the data (N / B; batches straddle epochs)."""
-        return self.n_episodes / self.batch_size
+        """Global steps per pass over the data (N clips / B; batches straddle epochs)."""
+        return self.n_clips / self.batch_size
 
     def positions(self, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """(episode indices, epochs) of this process's part of global batch ``step``."""
+        """(clip indices into ``self.clips``, epochs) of this process's part of global batch
+        ``step`` (a clip index equals the episode index when every episode holds one clip)."""
         return batch_positions(
-            step, self.batch_size, self.n_episodes, self.seed, self.shuffle,
+            step, self.batch_size, self.n_clips, self.seed, self.shuffle,
             self.process_index, self.process_count,
         )
 
-    def _cache_path(self, info: ep.EpisodeInfo, spec: clips_mod.ClipSpec) -> Path:
+    def _cache_path(self, info: ep.EpisodeInfo, spec: clips_mod.ClipSpec, start_s: float = 0.0) -> Path:
         parts = [str(info.path.resolve()), f"{self.width}x{self.height}", repr(spec)]
+        if start_s:
+            parts.append(f"start={start_s!r}")
         for name in (ep.CAM1_FILE, ep.CAM2_FILE, ep.RIG_FILE, ep.POSES_FILE):
             f = info.path / name
             if f.exists():
@@ -263,11 +275,12 @@ class ClipLoader:
         key = hashlib.sha1("|".join(parts).encode()).hexdigest()[:20]
         return self.cache_dir / f"{info.path.name}-{key}.npz"
 
-    def load_clip(self, episode_index: int) -> clips_mod.Clip:
-        """The packed clip of episode ``episode_index`` (through the cache if enabled)."""
+    def load_clip(self, clip_index: int) -> clips_mod.Clip:
+        """Packed clip ``clip_index`` of ``self.clips`` (through the cache if enabled)."""
+        episode_index, start_s = self.clips[clip_index]
         info = self.infos[episode_index]
         spec = self.spec if self.spec is not None else clips_mod.task_spec(info.meta.task)
-        cache = self._cache_path(info, spec) if self.cache_dir is not None else None
+        cache = self._cache_path(info, spec, start_s) if self.cache_dir is not None else None
         if cache is not None and cache.exists():
             try:
                 with np.load(cache, allow_pickle=False) as z:
@@ -280,7 +293,7 @@ class ClipLoader:
                 )
             except Exception:  # a damaged cache entry is rebuilt
                 pass
-        clip = clips_mod.clip_from_episode(info, spec, self.width, self.height)
+        clip = clips_mod.clip_from_episode(info, spec, self.width, self.height, start_s=start_s)
         if cache is not None:
             d = {k: np.asarray(v) for k, v in clip._asdict().items() if v is not None}
             fd, tmp = tempfile.mkstemp(dir=cache.parent, prefix="." + cache.name, suffix=".tmp")
@@ -302,7 +315,8 @@ class ClipLoader:
         else:
             clip_list = [self.load_clip(int(i)) for i in idx]
         arrays = collate(clip_list, self.with_poses)
-        arrays["episode_index"] = idx
+        arrays["episode_index"] = np.asarray([self.clips[int(i)][0] for i in idx], np.int32)
+        arrays["clip_start_s"] = np.asarray([self.clips[int(i)][1] for i in idx], np.float32)
         arrays["epoch"] = epochs
         return Batch(step, arrays)
 

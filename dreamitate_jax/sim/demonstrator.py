@@ -218,6 +218,8 @@ _PADDLE_HALF = 0.01  # pusher paddle half-thickness along its push direction (to
 _PADDLE_HALF_W = 0.037  # usable half-width of the 80 mm paddle (tool y)
 _PUSH_Z = 0.18 + 0.002  # tool origin height with the paddle 2 mm above the table
 _PRE = 0.02  # pre-contact standoff behind the face (m)
+_FACE_MIN_LEN = 0.015  # a pushable face is at least this long (m) ...
+_FACE_SLACK = 0.004  # ... and the centroid's line of push passes this far inside its contact
 _V_MAX = 0.35  # fastest push (m/s)
 
 
@@ -263,12 +265,12 @@ def push_faces(boxes: np.ndarray) -> list:
         p0, p1 = v[k], v[(k + 1) % len(v)]
         e = p1 - p0
         length = float(np.linalg.norm(e))
-        if length < 0.015:
+        if length < _FACE_MIN_LEN:
             continue
         e = e / length
         n = np.array([e[1], -e[0]])  # outward for a counter-clockwise hull
         t = float(-p0 @ e)
-        if not 0.004 <= t <= length - 0.004:
+        if not _FACE_SLACK <= t <= length - _FACE_SLACK:
             continue
         m = float(p0 @ n)
         # the material the paddle (80 mm wide) actually touches: a hull edge may bridge a
@@ -282,7 +284,7 @@ def push_faces(boxes: np.ndarray) -> list:
         best = None
         for o in np.linspace(-0.03, 0.03, 61)[np.argsort(np.abs(np.linspace(-0.03, 0.03, 61)))]:
             win = touch & (np.abs(sv - o) <= _PADDLE_HALF_W)
-            if win.any() and sv[win].min() <= -0.005 and sv[win].max() >= 0.005:
+            if win.any() and sv[win].min() <= -_FACE_SLACK and sv[win].max() >= _FACE_SLACK:
                 best = float(o)
                 break
         if best is not None:
@@ -521,6 +523,22 @@ def _clearance(pts, obstacles):
     return float(np.min(np.linalg.norm(pts[:, None] - obstacles[None], axis=-1)))
 
 
+_SWEEP_MEAN_V_MAX = 0.21  # m/s: the fastest mean sweep speed a route may need
+_SWEEP_A_LAT = 0.6  # m/s^2: the lateral acceleration a bean on the brush takes on a turn
+_SWEEP_LOOKAHEAD = 0.04  # m: the brush face turns towards the route this far ahead of the bean
+
+
+def _sweep_v_curve(pts, s) -> float:
+    """The mean speed allowed on a route (points ``pts``, arc length ``s``): its peak speed
+    (~1.7x the mean, `_speed_table`) keeps the lateral acceleration on its sharpest turn
+    under ``_SWEEP_A_LAT``."""
+    h = np.unwrap(np.arctan2(*np.gradient(pts, axis=0).T[::-1]))
+    kappa = np.abs(np.gradient(h)) / np.maximum(np.gradient(s), 1e-9)
+    k_max = float(np.max(kappa[5:-5])) if len(kappa) > 10 else 0.0
+    v_peak = math.sqrt(_SWEEP_A_LAT / k_max) if k_max > 1e-6 else np.inf
+    return min(_SWEEP_MEAN_V_MAX, v_peak / 1.7)
+
+
 def _speed_table(L: float, T: float, a_up: float = 0.35, a_down: float = 0.45):
     """Progress ``sigma(tau)`` (tau in [0, 1] over ``T`` s) of a smooth ramp-cruise-ramp speed
     profile covering ``L``: smoothstep ramps taking ``a_up`` / ``a_down`` of the time (a slow
@@ -570,6 +588,8 @@ class _SweepDemo:
         return out
 
     def plan(self, d, t, first: bool):
+        """One stroke: a chosen particle along a chosen route (straight, or round a distractor
+        on either side), the brush face steered towards the route ahead of the particle."""
         if not first:
             return None
         parts = self.particles(d)
@@ -577,7 +597,7 @@ class _SweepDemo:
         obstacles = np.asarray(self.meta["distractors"], float).reshape(-1, 2)
         routes = self._routes(parts, target, obstacles)
         left = self.t_end - t - 0.16 - 0.14
-        routes = [r for r in routes if r[4][-1] / left <= 0.21]
+        routes = [r for r in routes if r[4][-1] / _sweep_v_curve(r[3], r[4]) <= left]
         if not routes:
             raise RuntimeError("sweeping demonstrator: no particle can be swept to the target in time")
         costs = np.array([r[0] for r in routes])
@@ -585,8 +605,9 @@ class _SweepDemo:
         _, i, side, pts, s = routes[int(self.rng.choice(len(routes), p=w / w.sum()))]
         L = float(s[-1])
         # slow, steady sweeps (a rolling bean launched by a fast brush leaves it): most of the
-        # time left, at a speed drawn per episode
-        T = min(left, max(L / 0.08, left * self.rng.uniform(0.75, 1.0)))
+        # time left, at a speed drawn per episode, and slower on a curved route (the bean slides
+        # off the brush's end on a fast turn)
+        T = min(left, max(L / 0.08, L / _sweep_v_curve(pts, s), left * self.rng.uniform(0.75, 1.0)))
         tau_tab, sig_tab = _speed_table(L, T)
         heads = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
         back = 0.008 + _BRUSH_HALF_T + 0.004
@@ -599,20 +620,32 @@ class _SweepDemo:
             c = pts[j] - _dir(h) * back + lat * np.array([-math.sin(h), math.cos(h)])
             return np.array([c[0], c[1], _SWEEP_Z]), h + math.pi / 2
 
+        u_end = _dir(heads[-1])
+        self.steer = 0.0
+
         def sweep(tau, dd=None):
             sig = float(np.interp(tau, tau_tab, sig_tab))
-            if dd is not None:  # steer sideways towards the particle (closed loop, smoothed)
+            j = min(int(np.searchsorted(s, sig)), len(s) - 1)
+            h = heads[j]
+            if dd is not None:  # closed loop, smoothed: follow the particle sideways and turn
+                # the brush face towards a point a little ahead on the route, so a bean that
+                # drifts off the line is pushed back onto it
                 p = dd.qpos[self.qadr[i]:self.qadr[i] + 2]
-                j = min(int(np.searchsorted(s, sig)), len(s) - 1)
-                h = heads[j]
                 e = float((p - pts[j]) @ np.array([-math.sin(h), math.cos(h)]))
                 dt = 0.0 if self.last_t is None else max(dd.time - self.last_t, 0.0)
                 self.last_t = dd.time
-                self.lat += (np.clip(e, -0.03, 0.03) - self.lat) * min(1.0, dt / 0.12)
-            return brush(sig, self.lat)
+                a = min(1.0, dt / 0.12)
+                self.lat += (np.clip(e, -0.03, 0.03) - self.lat) * a
+                la = sig + _SWEEP_LOOKAHEAD
+                q = pts[min(int(np.searchsorted(s, la)), len(s) - 1)] + u_end * max(la - L, 0.0)
+                v = q - p
+                err = _wrap(math.atan2(v[1], v[0]) - h) if np.linalg.norm(v) > 1e-3 else 0.0
+                self.steer += (np.clip(err, -0.6, 0.6) - self.steer) * a
+            hh = h + self.steer
+            c = pts[j] + self.lat * np.array([-math.sin(h), math.cos(h)]) - _dir(hh) * back
+            return np.array([c[0], c[1], _SWEEP_Z]), hh + math.pi / 2
 
         p0, y0 = brush(0.0)
-        pL, yL = brush(L)
         up = np.array([0, 0, 0.035])
         jit = lambda: float(self.rng.uniform(0.9, 1.1))
         segs = [_Seg(0.16 * jit(), _line(p0 + up, y0, p0, y0)), _Seg(T, sweep, raw=True),

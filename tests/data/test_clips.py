@@ -59,6 +59,53 @@ def test_subsample_indices():
         clips.subsample_indices(90, 5.0, 6)
     with pytest.raises(ValueError, match="at least 2"):
         clips.subsample_indices(1, 30.0, 6)
+    # a later step of a multi-step recording: the same stride from its start frame
+    idx, valid = clips.subsample_indices(150, 30.0, 6, start=60)
+    np.testing.assert_array_equal(idx, 60 + np.arange(13) * 5)
+    assert valid.all()
+    idx, valid = clips.subsample_indices(100, 30.0, 6, start=60)
+    np.testing.assert_array_equal(idx, [60, 65, 70, 75, 80, 85, 90, 95] + [99] * 5)
+    assert valid.sum() == 8
+    with pytest.raises(ValueError, match="start"):
+        clips.subsample_indices(100, 30.0, 6, start=99)
+
+
+def test_multi_step_episode_gives_one_clip_per_step(make_episode, tmp_path):
+    from dreamitate_jax.data import loader as ld
+
+    # push-shape (2-s clips at 6 fps) recorded at 30 fps in three 2-s steps
+    root = tmp_path / "multi"
+    path = make_episode(name="ep_multi", n=150, width=64, height=36, fps=30.0, task="push_shape", root=root,
+                        extra={"clip_starts_s": [0.0, 2.0, 4.0]})[0]
+    make_episode(name="ep_single", n=70, width=64, height=36, fps=30.0, task="push_shape", root=root, seed=7)
+    info = ep.open_episode(path)
+    assert clips.clip_starts(info) == [0.0, 2.0, 4.0]
+    assert clips.clip_starts(ep.open_episode(root / "ep_single")) == [0.0]
+    src1, src2 = _decode_all(path / "cam1.mp4"), _decode_all(path / "cam2.mp4")
+    W, H = 24, 14
+    for start_s in (2.0, 4.0):
+        clip = clips.clip_from_episode(info, None, W, H, start_s=start_s)
+        sel = [min(int(start_s * 30) + 5 * k, 149) for k in range(13)]
+        np.testing.assert_array_equal(clip.source_index, sel + sel[1:])
+        exp = [_reference_crop_resize(src1[i], W, H) for i in sel] + [_reference_crop_resize(src2[i], W, H) for i in sel[1:]]
+        np.testing.assert_array_equal(clip.frames, np.stack(exp))
+        np.testing.assert_array_equal(clip.cond_images[1], _reference_crop_resize(src2[sel[0]], W, H))
+    # 4 s + 12 frames at 6 fps runs past the end (frame 149): padded and marked invalid
+    assert clip.valid[:13].sum() == 6
+    # the loader numbers the clips episode by episode: 3 + 1
+    lo = ld.ClipLoader([path, root / "ep_single"], width=W, height=H, batch_size=4, shuffle=False,
+                       process_index=0, process_count=1)
+    assert lo.n_clips == 4 and lo.clips == [(0, 0.0), (0, 2.0), (0, 4.0), (1, 0.0)]
+    b = lo.make_batch(0).arrays
+    np.testing.assert_array_equal(b["episode_index"], [0, 0, 0, 1])
+    np.testing.assert_array_equal(b["clip_start_s"], [0.0, 2.0, 4.0, 0.0])
+    np.testing.assert_array_equal(b["source_index"][1, 0], 60)
+    np.testing.assert_array_equal(b["frames"][2], clips.clip_from_episode(info, None, W, H, start_s=4.0).frames)
+    # a start outside the recording is refused, naming the episode
+    bad = make_episode(name="ep_bad", n=70, width=64, height=36, fps=30.0, task="push_shape", root=tmp_path / "bad",
+                       extra={"clip_starts_s": [0.0, 5.0]})[0]
+    with pytest.raises(ValueError, match="ep_bad.*clip_starts_s"):
+        ld.ClipLoader([bad], width=W, height=H, batch_size=1, process_index=0, process_count=1)
 
 
 def test_packed_clip_equals_the_right_source_frames(make_episode):

@@ -133,6 +133,30 @@ def test_sweeping_demonstration_succeeds(seed, split):
     _check_smooth_and_in_clip("sweeping", res)
 
 
+@pytest.mark.parametrize("seed", [1915600865, 408751236])
+def test_sweeping_steers_a_drifting_bean_back_onto_its_route(seed):
+    # episode_seed(0, 1) and (0, 15): with the brush face held along the route, the bean rolled
+    # off on a turn (1) or drifted sideways and stopped 50.2 mm from the target (15); steering
+    # the face towards the route ahead of the bean (and a turn-radius speed cap) brings it in
+    res = dm.run_demonstration("sweeping", seed, "train")
+    assert res.success and res.metrics["min_dist_m"] < 0.035, res.metrics
+    _check_smooth_and_in_clip("sweeping", res)
+
+
+def test_sweep_speed_cap_follows_the_turn_radius():
+    # a straight route keeps the mean-speed cap; a quarter circle of radius r caps the peak
+    # lateral acceleration v^2 / r at the bean's limit
+    t = np.linspace(0, 1, 200)
+    line = np.c_[0.2 * t, 0 * t]
+    s_line = np.r_[0, np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))]
+    assert dm._sweep_v_curve(line, s_line) == dm._SWEEP_MEAN_V_MAX
+    r = 0.05
+    arc = r * np.c_[np.cos(t * np.pi / 2), np.sin(t * np.pi / 2)]
+    s_arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(arc, axis=0), axis=1))]
+    v = dm._sweep_v_curve(arc, s_arc)
+    np.testing.assert_allclose((v * 1.7) ** 2 / r, dm._SWEEP_A_LAT, rtol=0.02)
+
+
 def test_convex_hull_matches_scipy():
     from scipy.spatial import ConvexHull
 

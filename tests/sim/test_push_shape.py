@@ -125,3 +125,34 @@ def test_target_overlay_blends_grey_inside_the_opencv_hull():
         np.testing.assert_array_equal(out[1], out[0])
     with pytest.raises(ValueError, match="must be uint8"):
         ps.target_overlay(img[0, :100], boxes, pose, rig, 1)
+
+
+def test_targets_are_reachable_and_the_rest_of_the_scene_unchanged():
+    # a T is pushed along its stem only: straight ahead is reachable, sideways is not
+    start = np.array([0.0, 0.0, 0.0])
+    fwd = dm_faces_dir("T", start)
+    assert ps.target_reachable("T", start, [*(start[:2] + 0.08 * fwd), 0.0])
+    side = np.array([-fwd[1], fwd[0]])
+    assert not ps.target_reachable("T", start, [*(start[:2] + 0.08 * side), 0.0])
+    changed = 0
+    for i in range(40):
+        key = jax.random.PRNGKey(i)
+        split = ("train", "test")[i % 2]
+        a, b = ps.make_scene(key, split), ps.make_scene(key, split, reachable_only=False)
+        assert ps.target_reachable(a.meta["shape"], a.meta["start"], a.meta["target"])
+        assert a.meta["shape"] == b.meta["shape"] and a.meta["rgba"] == b.meta["rgba"]
+        np.testing.assert_array_equal(a.meta["start"], b.meta["start"])
+        if not np.array_equal(a.meta["target"], b.meta["target"]):
+            changed += 1
+            assert not ps.target_reachable(b.meta["shape"], b.meta["start"], b.meta["target"])
+            d = np.linalg.norm(a.meta["target"][:2] - a.meta["start"][:2])
+            assert 0.0 < d <= 0.12 + 1e-9 and abs(a.meta["target"][2] - a.meta["start"][2]) <= math.pi / 6 + 1e-9
+    assert changed > 0  # the check does redraw some targets
+
+
+def dm_faces_dir(name, start):
+    """World direction of the push on the first stable face of ``name`` at pose ``start``."""
+    from dreamitate_jax.sim import demonstrator as dm
+
+    a = dm.push_faces(np.asarray(ps.shape_boxes(name)))[0][0]
+    return np.array([math.cos(start[2] + a), math.sin(start[2] + a)])

@@ -17,6 +17,7 @@ checked against MuJoCo's rendered segmentation in the tests.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -172,10 +173,39 @@ def _shape_xml(name: str, boxes: np.ndarray, rgba, pose) -> str:
     return "\n".join(rows)
 
 
-def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoRig | None = None) -> scenes.Scene:
+_TARGET_TRIES = 500
+
+
+@functools.lru_cache(maxsize=None)
+def _faces(name: str) -> tuple:
+    from dreamitate_jax.sim.demonstrator import push_faces
+
+    return tuple(push_faces(np.asarray(shape_boxes(name))))
+
+
+def target_reachable(name: str, start, target) -> bool:
+    """Whether a plan of at most two pushes with the 80 mm paddle on the shape's stable faces
+    (:func:`dreamitate_jax.sim.demonstrator.push_faces`) takes shape ``name`` from pose
+    ``start (3,)`` to ``target (3,)`` -- the demonstrator's planner, without execution."""
+    from dreamitate_jax.sim.demonstrator import _plan_pushes
+
+    plans = _plan_pushes(np.asarray(start, float), np.asarray(target, float), list(_faces(name)),
+                         symmetry_order(name), None, 2)
+    return len(plans) > 0
+
+
+def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoRig | None = None,
+               reachable_only: bool = True) -> scenes.Scene:
     """A randomised push-shape scene: shape from ``split`` ("train": letters, "test": digits and
     polygons) unless given, its initial pose and a target pose 6-12 cm away (yaw change up to
-    +-30 deg), foam colour and light from ``key``."""
+    +-30 deg), foam colour and light from ``key``.
+
+    ``reachable_only`` (default): the target is one a person can push the shape to -- a plan of
+    at most two pushes on its stable faces exists (:func:`target_reachable`); otherwise it is
+    drawn again.  A flat 80 mm paddle pushes some shapes (I, T, K, L, Y, Z, 1, 7) along one
+    axis only, so an unrestricted draw often asks for a sideways move no push makes.  In the
+    paper the demonstrator chooses where to push (the final pose becomes the goal) and the
+    experimenter places the evaluation targets; both are targets the tool can reach."""
     if split not in ("train", "test"):
         raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
     pool = TRAIN_SHAPES if split == "train" else TEST_SHAPES
@@ -190,6 +220,19 @@ def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoR
     target = np.array([start[0] + dist * math.cos(ang), start[1] + dist * math.sin(ang),
                        start[2] + rng.uniform(-math.pi / 6, math.pi / 6)])
     target[:2] = np.clip(target[:2], [-0.16, -0.12], [0.16, 0.1])
+    if reachable_only and not target_reachable(name, start, target):
+        # a target the paddle cannot push the shape to is drawn again (from a stream of its own,
+        # so the rest of the scene is the same as without the check)
+        rng_t = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+        for _ in range(_TARGET_TRIES):
+            ang, dist = rng_t.uniform(-math.pi, math.pi), rng_t.uniform(0.06, 0.12)
+            target = np.array([start[0] + dist * math.cos(ang), start[1] + dist * math.sin(ang),
+                               start[2] + rng_t.uniform(-math.pi / 6, math.pi / 6)])
+            target[:2] = np.clip(target[:2], [-0.16, -0.12], [0.16, 0.1])
+            if target_reachable(name, start, target):
+                break
+        else:
+            raise RuntimeError(f"push-shape scene: no reachable target for {name!r} in {_TARGET_TRIES} draws")
     rgba = tuple(_FOAM[int(rng.integers(len(_FOAM)))]) + (1.0,)
     mount = scenes.ArmMount("ur5e", "pusher", "", UR5E_BASE)
     rig = StereoRig.paper_default() if rig is None else rig
