@@ -61,7 +61,8 @@ class PolicyConfig:
     tool: the tool's name (:mod:`dreamitate_jax.sim.tools`; its mesh, colour and tip points);
     T_flange_tool: (4, 4) tool frame in the robot flange frame (identity for our tools);
     min_valid: tracked frames (of ``split - 1``) a plan needs; max_step_m / max_step_deg:
-    largest plausible motion between consecutive frames; table_z / table_margin: a tool point
+    largest plausible motion between consecutive frames (the push-shape demonstrator's re-grip
+    between two pushes turns the tool by up to 65 deg in one 6-fps frame); table_z / table_margin: a tool point
     below ``table_z - table_margin`` makes a plan implausible; approach_lift_m: untracked
     leading / trailing frames descend onto / retreat up from the first / last tracked pose
     over this height (:func:`fill_invalid`).
@@ -83,7 +84,7 @@ class PolicyConfig:
     T_flange_tool: tuple = tuple(map(tuple, np.eye(4).tolist()))
     min_valid: int = 8
     max_step_m: float = 0.12
-    max_step_deg: float = 60.0
+    max_step_deg: float = 90.0
     table_z: float = 0.0
     table_margin: float = 0.03
     approach_lift_m: float = 0.05

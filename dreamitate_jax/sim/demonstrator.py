@@ -495,6 +495,7 @@ class _PushShapeDemo:
                         final_pose=[float(v) for v in pose], choices=self.choices), (self.meta["shape"],)
 
 
+PUSH_IMPRATIO = 10.0  # push-shape demonstrations: elliptic cones with this impratio (see run_demonstration)
 PUSH_SUCCESS_IOU = 0.8  # a push-shape demonstration succeeds with IoU >= 0.8 and yaw error <= 10 deg
 PUSH_SUCCESS_ROT_DEG = 10.0
 
@@ -926,6 +927,13 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
     # light objects needs a converged solver, and C MuJoCo affords it
     m.opt.iterations, m.opt.ls_iterations = 50, 20
+    if task == "push_shape":
+        # elliptic friction cones: with pyramidal ones (and soft contacts) a foam shape under the
+        # paddle slipped sideways along it -- median 9-14 mm per push of 5-20 cm, up to 5 cm --
+        # and the demonstrator's plans missed (3-step episodes: 68% -> 80% of 50 training scenes,
+        # 78% -> 84% of 50 test scenes).  Rotation and scooping did worse with them (50%, 92%
+        # of 50 training scenes), so they keep the scene's pyramidal cones.
+        m.opt.cone, m.opt.impratio = mujoco.mjtCone.mjCONE_ELLIPTIC, PUSH_IMPRATIO
     if model_hook is not None:
         model_hook(m)
     d = mujoco.MjData(m)

@@ -1,8 +1,9 @@
 """The Dreamitate policy's pure steps (analytic cases) and the policy end to end on a known-good
 video of the tool rendered by MuJoCo along a true push: tracked and executed, scored against
 executing the true trajectory directly with C MuJoCo; and ``dreamitate track`` on that same
-video recovering the true poses; and a tiny random model whose video cannot be tracked (plan
-flagged, never executed)."""
+video recovering the true poses. (The tiny random model whose video cannot be tracked -- plan
+flagged, never executed -- is ``test_dreamitate_random_model.py``, a file of its own so that
+pytest-xdist's ``--dist loadfile`` runs it on another worker than the known-good fixture.)"""
 import json
 import math
 
@@ -13,8 +14,6 @@ import pytest
 
 from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.policy import dreamitate as dp
-from dreamitate_jax.tracking.refine import RefineConfig
-from dreamitate_jax.tracking.track import TrackConfig
 
 
 # ----------------------------------------------------------------------------- pure steps
@@ -88,9 +87,12 @@ def test_check_plan_flags():
     jump2[8:, 1, 3] += 0.2
     assert dp.check_plan(jump2, gap, cfg, tips).usable
     spin = _line()
-    c, s = math.cos(math.radians(90)), math.sin(math.radians(90))
-    spin[6:, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ spin[6:, :3, :3]
+    rz = lambda a: np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    spin[6:, :3, :3] = rz(math.radians(120)) @ spin[6:, :3, :3]  # 120 deg in one frame
     assert "deg/frame" in dp.check_plan(spin, ok, cfg, tips).reason
+    regrip = _line()  # a quick re-grip between two pushes (the demonstrator's: up to 65 deg)
+    regrip[6:, :3, :3] = rz(math.radians(70)) @ regrip[6:, :3, :3]
+    assert dp.check_plan(regrip, ok, cfg, tips).usable
     # tool point at z = 0.2 - 0.18 = 0.02 (fine); at 0.14 - 0.18 = -0.04 (below the table)
     low = _line(z=0.14)
     chk = dp.check_plan(low, ok, cfg, tips)
@@ -156,40 +158,6 @@ def test_policy_config_validation():
         dp.PolicyConfig(min_valid=13)
 
 
-@pytest.mark.slow
-def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
-    """Every stage with the tiny config: random weights -> a video with no tool -> tracking
-    fails -> the plan is flagged, re-sampled, flagged again and never executed: the shape stays
-    where the scene put it (the scene's own metric at its start pose)."""
-    from dreamitate_jax import evaluate as ev
-    from dreamitate_jax.sim.demonstrator import scene_key
-    from dreamitate_jax.sim.tasks import push_shape as ps
-    from dreamitate_jax.video import pipeline as pl
-    from dreamitate_jax.video.train_cli import model_config
-
-    W, H = 48, 32
-    pcfg = model_config("tiny", W, H)
-    # jitted init (one XLA program instead of op-by-op dispatch; the weights are just random)
-    params = jax.jit(pl.init_pipeline_params, static_argnums=0)(pcfg, jax.random.PRNGKey(0))
-    cfg = dp.PolicyConfig(width=W, height=H, num_steps=2, samples=1)
-    tc = TrackConfig(refine=RefineConfig(coarse_size=16, fine_size=24, n_hypotheses=32, top_k=1, coarse_iters=2,
-                                         fine_iters=2), coarse_faces=60, fine_faces=80, joint_top_k=0, joint_iters=2)
-    policy = dp.DreamitatePolicy.from_parts(cfg, pcfg, params, track_config=tc)
-    ecfg = ev.EvalConfig(trials=1, samples=1, chunks=1, resample=1, backend="c", figures=1, videos=1,
-                         progress=False)
-    res = ev.evaluate(policy, ecfg, tmp_path, log=lambda *a: None)
-    assert res["plans"] == 1 and res["skipped_plans"] == 1 and res["flagged_plans"] == 2  # first try + resample
-    assert all("tracking" in f["reason"] or "jump" in f["reason"] or "table" in f["reason"] for f in res["flagged"])
-    trial = res["per_trial"][0]
-    sc = ps.make_scene(scene_key(ev.trial_seed(0, 0)), "test", rig=StereoRig.paper_default().crop_resize(2 * W, 2 * H))
-    ref = ps.metric(sc.meta["boxes"], jnp.asarray(sc.meta["start"], jnp.float32), jnp.asarray(sc.meta["target"]),
-                    sc.meta["symmetry"], StereoRig.paper_default())
-    assert trial["shape"] == sc.meta["shape"]
-    assert abs(trial["iou"] - float(ref["iou"])) < 1e-3  # nothing was executed
-    assert (tmp_path / "figures" / "trial_00000.png").is_file()
-    assert not (tmp_path / "videos").exists() or not list((tmp_path / "videos").glob("*.mp4"))
-
-
 # the tracker settings of the known-good-video tests (those of the policy at 192x112)
 TRACK = dp.default_track_config(192, 112)
 
@@ -220,7 +188,7 @@ def _same_inputs(a, b) -> bool:
 
 @pytest.fixture(scope="module")
 def known_good(tmp_path_factory):
-    """The demonstrator's push on the trial-0 scene of evaluation seed 6, rendered by MuJoCo at
+    """The demonstrator's push on the trial-0 scene of evaluation seed 5, rendered by MuJoCo at
     the model resolution, written as the packed mp4 ``dreamitate generate`` writes and decoded
     back; that decoded video is injected as the generated video and the evaluation harness runs
     the policy on it (tracks, executes on the robot with C MuJoCo, scores). The one tracker call
@@ -234,7 +202,7 @@ def known_good(tmp_path_factory):
     W, H = 192, 112
     # evaluation seed whose trial-0 scene has a successful demonstration and a foam colour unlike
     # the yellow pusher (seed 1: an orange hexagon, which the colour segmentation takes for the tool)
-    SEED = 6
+    SEED = 5
     root = tmp_path_factory.mktemp("known_good")
     raw, T_true, demo = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
     (root / "gen").mkdir()

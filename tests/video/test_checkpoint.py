@@ -220,8 +220,12 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
             "--vae", str(tmp_path / "vae"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "100",
             "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "0.05",
             "--compilation-cache", str(tmp_path / "xla")]
-    # one run: stops after its first step (--max-seconds 0) with a checkpoint, then exports
-    assert train_cli.main(args + ["--max-seconds", "0", "--export", str(tmp_path / "pack")]) == 0
+    # one run: stops after its first step (--max-seconds 0) with a checkpoint, then exports. In a
+    # subprocess (the script form of ``train_cli.main``) with the SIGKILL test's fast-compile XLA
+    # flags: the in-process run compiled the train step at full optimisation (~2.5x slower)
+    r = subprocess.run([sys.executable, str(SCRIPT)] + args + ["--max-seconds", "0", "--export", str(tmp_path / "pack")],
+                       env=_env(), capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
     cfg, params, info = MP.load_model(tmp_path / "pack")
     assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 1 and info["task"] == "push_shape"
