@@ -16,7 +16,9 @@ tracked tool pose is directly an IK target.  Units: metres.
   back face at x = -23 mm) with side walls and a back wall at the shaft end, open towards +x
   and at the far end (+z): drag it along +z, blade down, and particles ride onto it.
 * ``gripper_left`` / ``gripper_right``: disc, shaft, a finger block with a rubber pad on its +x
-  (left) / -x (right) face; two arms pinch an object between their pads.
+  (left) / -x (right) face and a tab on its back, off-centre towards +y (it breaks the block's
+  180 deg symmetry about the tool axis, so that the tracker can tell the pad side); two arms
+  pinch an object between their pads.
 
 Each tool is a union of primitives (``ToolSpec.parts``).  ``tool_mesh`` fuses them with
 manifold3d into one watertight mesh (the CAD model the tracker uses, exported by
@@ -73,6 +75,10 @@ _MOUNT = ("cyl", 0.0, 0.01, 0.032)
 
 def _gripper(name, side, rgba):
     pad_x = side * 0.0175
+    # a tab on the back of the finger block, off the tool axis: without it the tool differs from
+    # its own 180 deg turn about its axis only by the 5 mm pad, which the tracker could not tell
+    # apart when the hand hid part of the pad
+    tab = ("box", (-side * 0.025, 0.012, 0.132), (0.01, 0.013, 0.012))
     return ToolSpec(
         name=name,
         arm="xarm7",
@@ -82,8 +88,9 @@ def _gripper(name, side, rgba):
             ("cyl", 0.01, 0.12, 0.01),
             ("box", (0.0, 0.0, 0.14), (0.015, 0.025, 0.02)),
             ("box", (pad_x, 0.0, 0.14), (0.0025, 0.025, 0.02)),
+            tab,
         ),
-        collision=(("box", (side * 0.0025, 0.0, 0.14), (0.0175, 0.025, 0.02)),),
+        collision=(("box", (side * 0.0025, 0.0, 0.14), (0.0175, 0.025, 0.02)), tab),
         tip_points=_corners(0.02, 0.025, 0.16),
         tracked="whole tool",
         friction=1.5,
