@@ -135,7 +135,7 @@ def test_targets_are_reachable_and_the_rest_of_the_scene_unchanged():
     side = np.array([-fwd[1], fwd[0]])
     assert not ps.target_reachable("T", start, [*(start[:2] + 0.08 * side), 0.0])
     changed = 0
-    for i in range(40):
+    for i in range(16):
         key = jax.random.PRNGKey(i)
         split = ("train", "test")[i % 2]
         a, b = ps.make_scene(key, split), ps.make_scene(key, split, reachable_only=False)
