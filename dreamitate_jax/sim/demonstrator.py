@@ -644,13 +644,15 @@ class _SweepDemo:
                 self.steer += (np.clip(err, -0.6, 0.6) - self.steer) * a
             hh = h + self.steer
             c = pts[j] + self.lat * np.array([-math.sin(h), math.cos(h)]) - _dir(hh) * back
-            return np.array([c[0], c[1], _SWEEP_Z]), hh + math.pi / 2
+            self.last_pose = (np.array([c[0], c[1], _SWEEP_Z]), hh + math.pi / 2)
+            return self.last_pose
 
         p0, y0 = brush(0.0)
         up = np.array([0, 0, 0.035])
         jit = lambda: float(self.rng.uniform(0.9, 1.1))
+        # the lift starts where the (steered) sweep ended
         segs = [_Seg(0.16 * jit(), _line(p0 + up, y0, p0, y0)), _Seg(T, sweep, raw=True),
-                _Seg(0.14, lambda s_, dd=None: (lambda b: (b[0] + s_ * up, b[1]))(brush(L, self.lat)))]
+                _Seg(0.14, lambda s_, dd=None: (self.last_pose[0] + s_ * up, self.last_pose[1]))]
         return segs, (p0 + up, y0)
 
     def result(self, d, rig):

@@ -124,6 +124,12 @@ def test_push_shape_demonstration_succeeds(seed):
     _check_smooth_and_in_clip("push_shape", res)
 
 
+def _max_turn_per_frame_deg(res):
+    T = res.T_world_tool[1:]
+    R = np.einsum("tji,tjk->tik", T[:-1, :3, :3], T[1:, :3, :3])
+    return float(np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))).max())
+
+
 @pytest.mark.parametrize("seed,split", [(0, "train"), (3, "test")])
 def test_sweeping_demonstration_succeeds(seed, split):
     res = dm.run_demonstration("sweeping", seed, split)
@@ -131,6 +137,9 @@ def test_sweeping_demonstration_succeeds(seed, split):
     assert res.metrics["min_dist_m"] <= sw.SUCCESS_RADIUS
     assert res.metrics["choices"]["route"] in ("straight", "left", "right")
     _check_smooth_and_in_clip("sweeping", res)
+    # the brush turns smoothly, the lift included (it starts from the steered pose: seed 0's
+    # lift once snapped back 34 deg in one 30-fps frame)
+    assert _max_turn_per_frame_deg(res) < 8.0
 
 
 @pytest.mark.parametrize("seed", [1915600865, 408751236])
@@ -141,6 +150,7 @@ def test_sweeping_steers_a_drifting_bean_back_onto_its_route(seed):
     res = dm.run_demonstration("sweeping", seed, "train")
     assert res.success and res.metrics["min_dist_m"] < 0.035, res.metrics
     _check_smooth_and_in_clip("sweeping", res)
+    assert _max_turn_per_frame_deg(res) < 8.0
 
 
 def test_sweep_speed_cap_follows_the_turn_radius():
