@@ -62,8 +62,8 @@ class PolicyConfig:
     T_flange_tool: (4, 4) tool frame in the robot flange frame (identity for our tools);
     min_valid: tracked frames (of ``split - 1``) a plan needs; max_step_m / max_step_deg:
     largest plausible motion between consecutive frames (the push-shape demonstrator's re-grip
-    between two pushes turns the tool by up to 65 deg in one 6-fps frame); table_z / table_margin: a tool point
-    below ``table_z - table_margin`` makes a plan implausible; approach_lift_m: untracked
+    between two pushes turns the tool by up to 65 deg in one 6-fps frame); table_z /
+    table_margin: a tool point below ``table_z - table_margin`` makes a plan implausible; approach_lift_m: untracked
     leading / trailing frames descend onto / retreat up from the first / last tracked pose
     over this height (:func:`fill_invalid`).
     """

@@ -218,8 +218,6 @@ _PADDLE_HALF = 0.01  # pusher paddle half-thickness along its push direction (to
 _PADDLE_HALF_W = 0.037  # usable half-width of the 80 mm paddle (tool y)
 _PUSH_Z = 0.18 + 0.002  # tool origin height with the paddle 2 mm above the table
 _PRE = 0.02  # pre-contact standoff behind the face (m)
-_FACE_MIN_LEN = 0.015  # a pushable face is at least this long (m) ...
-_FACE_SLACK = 0.004  # ... and the centroid's line of push passes this far inside its contact
 _V_MAX = 0.35  # fastest push (m/s)
 
 
@@ -265,12 +263,12 @@ def push_faces(boxes: np.ndarray) -> list:
         p0, p1 = v[k], v[(k + 1) % len(v)]
         e = p1 - p0
         length = float(np.linalg.norm(e))
-        if length < _FACE_MIN_LEN:
+        if length < 0.015:
             continue
         e = e / length
         n = np.array([e[1], -e[0]])  # outward for a counter-clockwise hull
         t = float(-p0 @ e)
-        if not _FACE_SLACK <= t <= length - _FACE_SLACK:
+        if not 0.004 <= t <= length - 0.004:
             continue
         m = float(p0 @ n)
         # the material the paddle (80 mm wide) actually touches: a hull edge may bridge a
@@ -284,7 +282,7 @@ def push_faces(boxes: np.ndarray) -> list:
         best = None
         for o in np.linspace(-0.03, 0.03, 61)[np.argsort(np.abs(np.linspace(-0.03, 0.03, 61)))]:
             win = touch & (np.abs(sv - o) <= _PADDLE_HALF_W)
-            if win.any() and sv[win].min() <= -_FACE_SLACK and sv[win].max() >= _FACE_SLACK:
+            if win.any() and sv[win].min() <= -0.004 and sv[win].max() >= 0.004:  # (5 mm before 2026-12-15: Y lacked its arm ends)
                 best = float(o)
                 break
         if best is not None:
@@ -384,6 +382,13 @@ def _push_segments(obj_pose, push, v: float, jitter: Callable[[], float]):
 
 
 class _PushShapeDemo:
+    # elliptic friction cones: with pyramidal ones (and soft contacts) a foam shape under the
+    # paddle slipped sideways along it -- median 9-14 mm per push of 5-20 cm, up to 5 cm -- and
+    # the demonstrator's plans missed (3-step episodes: 68% -> 80% of 50 training scenes, 78% ->
+    # 84% of 50 test scenes).  Rotation and scooping did worse with them (50%, 92% of 50
+    # training scenes), so they keep the scene's pyramidal cones.
+    model_options = dict(cone=mujoco.mjtCone.mjCONE_ELLIPTIC, impratio=10.0)
+
     def __init__(self, m, scene, rng, t_end):
         self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
         self.qadr = m.jnt_qposadr[m.joint("shape_free").id]
@@ -495,7 +500,6 @@ class _PushShapeDemo:
                         final_pose=[float(v) for v in pose], choices=self.choices), (self.meta["shape"],)
 
 
-PUSH_IMPRATIO = 10.0  # push-shape demonstrations: elliptic cones with this impratio (see run_demonstration)
 PUSH_SUCCESS_IOU = 0.8  # a push-shape demonstration succeeds with IoU >= 0.8 and yaw error <= 10 deg
 PUSH_SUCCESS_ROT_DEG = 10.0
 
@@ -615,12 +619,6 @@ class _SweepDemo:
         self.choices = dict(particle=int(i), route=side, length_m=round(L, 4))
         self.path = (pts, s, heads)
 
-        def brush(sig, lat=0.0):
-            j = min(int(np.searchsorted(s, sig)), len(s) - 1)
-            h = heads[j]
-            c = pts[j] - _dir(h) * back + lat * np.array([-math.sin(h), math.cos(h)])
-            return np.array([c[0], c[1], _SWEEP_Z]), h + math.pi / 2
-
         u_end = _dir(heads[-1])
         self.steer = 0.0
 
@@ -647,7 +645,7 @@ class _SweepDemo:
             self.last_pose = (np.array([c[0], c[1], _SWEEP_Z]), hh + math.pi / 2)
             return self.last_pose
 
-        p0, y0 = brush(0.0)
+        p0, y0 = sweep(0.0)  # steer 0: the brush square behind the bean, on the route
         up = np.array([0, 0, 0.035])
         jit = lambda: float(self.rng.uniform(0.9, 1.1))
         # the lift starts where the (steered) sweep ended
@@ -929,13 +927,8 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
     # light objects needs a converged solver, and C MuJoCo affords it
     m.opt.iterations, m.opt.ls_iterations = 50, 20
-    if task == "push_shape":
-        # elliptic friction cones: with pyramidal ones (and soft contacts) a foam shape under the
-        # paddle slipped sideways along it -- median 9-14 mm per push of 5-20 cm, up to 5 cm --
-        # and the demonstrator's plans missed (3-step episodes: 68% -> 80% of 50 training scenes,
-        # 78% -> 84% of 50 test scenes).  Rotation and scooping did worse with them (50%, 92%
-        # of 50 training scenes), so they keep the scene's pyramidal cones.
-        m.opt.cone, m.opt.impratio = mujoco.mjtCone.mjCONE_ELLIPTIC, PUSH_IMPRATIO
+    for k, v in getattr(_DEMOS[task], "model_options", {}).items():  # the person's world (see the demos)
+        setattr(m.opt, k, v)
     if model_hook is not None:
         model_hook(m)
     d = mujoco.MjData(m)

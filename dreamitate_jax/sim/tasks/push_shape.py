@@ -194,6 +194,16 @@ def target_reachable(name: str, start, target) -> bool:
     return len(plans) > 0
 
 
+def _draw_target(rng: np.random.Generator, start: np.ndarray) -> np.ndarray:
+    """A target pose 6-12 cm from ``start`` in any direction, yaw within +-30 deg, on the table."""
+    ang = rng.uniform(-math.pi, math.pi)
+    dist = rng.uniform(0.06, 0.12)
+    target = np.array([start[0] + dist * math.cos(ang), start[1] + dist * math.sin(ang),
+                       start[2] + rng.uniform(-math.pi / 6, math.pi / 6)])
+    target[:2] = np.clip(target[:2], [-0.16, -0.12], [0.16, 0.1])
+    return target
+
+
 def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoRig | None = None,
                reachable_only: bool = True) -> scenes.Scene:
     """A randomised push-shape scene: shape from ``split`` ("train": letters, "test": digits and
@@ -202,8 +212,8 @@ def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoR
 
     ``reachable_only`` (default): the target is one a person can push the shape to -- a plan of
     at most two pushes on its stable faces exists (:func:`target_reachable`); otherwise it is
-    drawn again.  A flat 80 mm paddle pushes some shapes (I, T, K, L, Y, Z, 1, 7) along one
-    axis only, so an unrestricted draw often asks for a sideways move no push makes.  In the
+    drawn again.  A flat 80 mm paddle has one or two stable faces on some shapes (I, T, K, L,
+    Z, 1, 7), so an unrestricted draw often asks for a sideways move no push makes.  In the
     paper the demonstrator chooses where to push (the final pose becomes the goal) and the
     experimenter places the evaluation targets; both are targets the tool can reach."""
     if split not in ("train", "test"):
@@ -215,20 +225,13 @@ def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoR
         raise ValueError(f"shape: {name!r} is not in the {split} set")
     boxes = shape_boxes(name)
     start = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.06), rng.uniform(-math.pi, math.pi)])
-    ang = rng.uniform(-math.pi, math.pi)
-    dist = rng.uniform(0.06, 0.12)
-    target = np.array([start[0] + dist * math.cos(ang), start[1] + dist * math.sin(ang),
-                       start[2] + rng.uniform(-math.pi / 6, math.pi / 6)])
-    target[:2] = np.clip(target[:2], [-0.16, -0.12], [0.16, 0.1])
+    target = _draw_target(rng, start)
     if reachable_only and not target_reachable(name, start, target):
         # a target the paddle cannot push the shape to is drawn again (from a stream of its own,
         # so the rest of the scene is the same as without the check)
         rng_t = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
         for _ in range(_TARGET_TRIES):
-            ang, dist = rng_t.uniform(-math.pi, math.pi), rng_t.uniform(0.06, 0.12)
-            target = np.array([start[0] + dist * math.cos(ang), start[1] + dist * math.sin(ang),
-                               start[2] + rng_t.uniform(-math.pi / 6, math.pi / 6)])
-            target[:2] = np.clip(target[:2], [-0.16, -0.12], [0.16, 0.1])
+            target = _draw_target(rng_t, start)
             if target_reachable(name, start, target):
                 break
         else:
