@@ -48,6 +48,10 @@ def main(argv=None) -> int:
     p.add_argument("--vae-lr", type=float, default=2e-4)
     p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
     p.add_argument("--unet-seconds", type=float, default=None, help="wall-clock budget of this run's UNet stage")
+    p.add_argument("--total-seconds", type=float, default=None,
+                   help="wall-clock budget of this whole run, start-up and compiles included; the UNet stage stops "
+                        "--export-margin seconds before it so that the checkpoint and the export are written in time")
+    p.add_argument("--export-margin", type=float, default=45.0)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--ema-decay", type=float, default=0.999)
@@ -63,6 +67,8 @@ def main(argv=None) -> int:
     p.add_argument("--stage", choices=("all", "vae", "unet"), default="all", help="run only this stage")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    t_run = time.time()
+    deadline = None if a.total_seconds is None else t_run + a.total_seconds - a.export_margin
 
     import jax
 
@@ -85,13 +91,17 @@ def main(argv=None) -> int:
     if a.stage != "unet" and not MP.is_pack(vae_dir):
         t0 = time.time()
         pcfg = train_cli.model_config(a.config, a.width, a.height)
+        vae_seconds = a.vae_seconds
+        if deadline is not None:  # leave the UNet stage at least 2/3 of what is left
+            left = (deadline - time.time()) / 3
+            vae_seconds = left if vae_seconds is None else min(vae_seconds, left)
         vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk,
                                  max_frames=a.vae_frames)
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
                             spec=spec, max_steps=a.vae_steps, workers=a.workers, prefetch=4, cache_dir=cache)
         try:
             vparams, vae_cfg, hist = TV.train_vae(loader, pcfg.vae, vcfg, jax.random.PRNGKey(a.seed + 17),
-                                                  max_seconds=a.vae_seconds, log_every=min(a.log_every, 50))
+                                                  max_seconds=vae_seconds, log_every=min(a.log_every, 50))
         finally:
             loader.close()
         pcfg = pcfg.__class__(pcfg.unet, vae_cfg, pcfg.embedder, pcfg.num_frames, pcfg.split, pcfg.decode_chunk,
@@ -116,6 +126,8 @@ def main(argv=None) -> int:
               "--sample-every", "0", "--export", export, "--sync-checkpoints"]
     if a.unet_seconds is not None:
         argv_t += ["--max-seconds", str(a.unet_seconds)]
+    if deadline is not None:
+        argv_t += ["--deadline", f"{deadline:.1f}"]
     if a.init_pack is not None:
         argv_t += ["--init-pack", a.init_pack]
     if a.no_progress:

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model pack whose (trained) VAE replaces the config's and stays frozen (small configs)")
     p.add_argument("--max-seconds", type=float, default=None,
                    help="stop after this many seconds of training (a checkpoint is written; rerun to resume)")
+    p.add_argument("--deadline", type=float, default=None,
+                   help="stop once the clock passes this Unix time, start-up included (batch-queue jobs; "
+                        "a checkpoint is written as for --max-seconds)")
     p.add_argument("--export", default=None,
                    help="write the final weights (EMA if enabled) as a model pack here (bf16 params)")
     p.add_argument("--random-init", action="store_true", help="allow --config svd without --init (benchmarks)")
@@ -396,11 +399,14 @@ def main(argv=None) -> int:
                 (bar.write if bar is not None else print)(f"step {step} samples: {paths[0]} ...")
             if args.debug_step_sleep > 0:
                 time.sleep(args.debug_step_sleep)
-            if args.max_seconds is not None and time.time() - t_start > args.max_seconds and step < tcfg.steps:
+            now = time.time()
+            over = ("--max-seconds" if args.max_seconds is not None and now - t_start > args.max_seconds else
+                    "--deadline" if args.deadline is not None and now > args.deadline else None)
+            if over is not None and step < tcfg.steps:
                 if step % tcfg.checkpoint_every:
                     ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
                 stopped_early = True
-                (bar.write if bar is not None else print)(f"step {step}: --max-seconds {args.max_seconds:g} reached, "
+                (bar.write if bar is not None else print)(f"step {step}: {over} reached, "
                                                           "stopping (rerun with the same --out to resume)")
                 break
     finally:

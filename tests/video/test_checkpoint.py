@@ -199,7 +199,8 @@ def test_train_video_cli_rejects_bad_arguments(tmp_path):
 
 
 def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
-    """--vae (a trained VAE pack stays frozen), --max-seconds (stops with a checkpoint; resuming
+    """--vae (a trained VAE pack stays frozen), --deadline (stops with a checkpoint, as
+    --max-seconds does through the same branch; resuming
     from a checkpoint is the SIGKILL test's), --export (a loadable bf16 model pack of the
     trained weights)."""
     import dataclasses
@@ -220,10 +221,10 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
             "--vae", str(tmp_path / "vae"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "100",
             "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "0.05",
             "--compilation-cache", str(tmp_path / "xla")]
-    # one run: stops after its first step (--max-seconds 0) with a checkpoint, then exports. In a
+    # one run: stops after its first step (a deadline long past) with a checkpoint, then exports. In a
     # subprocess (the script form of ``train_cli.main``) with the SIGKILL test's fast-compile XLA
     # flags: the in-process run compiled the train step at full optimisation (~2.5x slower)
-    r = subprocess.run([sys.executable, str(SCRIPT)] + args + ["--max-seconds", "0", "--export", str(tmp_path / "pack")],
+    r = subprocess.run([sys.executable, str(SCRIPT)] + args + ["--deadline", "1", "--export", str(tmp_path / "pack")],
                        env=_env(), capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
