@@ -484,7 +484,8 @@ class _PushShapeDemo:
         self.n_pushes += 1
         self.step_pushes += 1
         self.choices.append(dict(step=self.step, face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
-                                 turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes)))
+                                 turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes),
+                                 pose=[round(float(x), 4) for x in cur]))  # the shape's pose when planned
         return segs, start
 
     def result(self, d, rig):
