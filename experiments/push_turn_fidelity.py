@@ -61,10 +61,7 @@ def probe(name: str, face, turn: float, S: float = 0.08, v: float = 0.12, start=
 
     split = "train" if name in ps.TRAIN_SHAPES else "test"
     sc = ps.make_scene(dm.scene_key(0), split, shape=name, reachable_only=False)
-    m = mujoco.MjModel.from_xml_string(dm.demo_scene_xml(sc, hand=False))
-    m.opt.iterations, m.opt.ls_iterations = 50, 20  # as run_demonstration
-    for k, val in dm._PushShapeDemo.model_options.items():
-        setattr(m.opt, k, val)
+    m = dm.demo_model("push_shape", sc, hand=False)
     d = mujoco.MjData(m)
     adr = m.jnt_qposadr[m.joint("shape_free").id]
     mujoco.mj_forward(m, d)
@@ -75,8 +72,7 @@ def probe(name: str, face, turn: float, S: float = 0.08, v: float = 0.12, start=
     q4 = np.zeros(4)
 
     def yaw():
-        w, x, y, z = d.qpos[adr + 3:adr + 7]
-        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return float(ps.object_pose(d.qpos[adr:adr + 7])[2])
 
     def put(entry):
         T = dm._pose_T(entry)

@@ -908,6 +908,18 @@ def _pose_T(entry) -> np.ndarray:
     return T
 
 
+def demo_model(task: str, scene: scenes.Scene, hand: bool = True) -> mujoco.MjModel:
+    """The demonstrator's world for ``scene``: its MJCF with the free-floating tool (and the
+    hand), a converged solver, and the task demonstrator's own physics options."""
+    m = mujoco.MjModel.from_xml_string(demo_scene_xml(scene, hand=hand))
+    # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
+    # light objects needs a converged solver, and C MuJoCo affords it
+    m.opt.iterations, m.opt.ls_iterations = 50, 20
+    for k, v in getattr(_DEMOS[task], "model_options", {}).items():  # the person's world (see the demos)
+        setattr(m.opt, k, v)
+    return m
+
+
 def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig | None = None,
                       cfg: DemoConfig = DemoConfig(),
                       on_frame: Callable[[mujoco.MjModel, mujoco.MjData, int], None] | None = None,
@@ -924,12 +936,7 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     spec = task_spec(task)
     scene = _make_scene(task, seed, split, rig)
     rig = scene.rig
-    m = mujoco.MjModel.from_xml_string(demo_scene_xml(scene, hand=cfg.hand))
-    # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
-    # light objects needs a converged solver, and C MuJoCo affords it
-    m.opt.iterations, m.opt.ls_iterations = 50, 20
-    for k, v in getattr(_DEMOS[task], "model_options", {}).items():  # the person's world (see the demos)
-        setattr(m.opt, k, v)
+    m = demo_model(task, scene, hand=cfg.hand)
     if model_hook is not None:
         model_hook(m)
     d = mujoco.MjData(m)
