@@ -135,6 +135,14 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
     step_fn = make_vae_step(vcfg, cfg)
     t0 = time.time()
     hist, held = [], []
+    m, n_done = None, 0
+
+    def record(m, step):
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        m["step"], m["seconds"] = step, time.time() - t0
+        hist.append(m)
+        log("vae step {step} loss={loss:.4f} l1={l1:.4f} psnr={psnr:.2f} kl={kl:.1f} ({seconds:.0f} s)".format(**m))
+
     for i, batch in enumerate(loader):
         if i >= cfg.steps or (max_seconds is not None and time.time() - t0 > max_seconds):
             break
@@ -144,11 +152,11 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
         if len(held) < 4:
             held.append(np.asarray(fr))
         state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, i))
-        if (i + 1) % log_every == 0:
-            m = {k: float(v) for k, v in jax.device_get(m).items()}
-            m["step"], m["seconds"] = i + 1, time.time() - t0
-            hist.append(m)
-            log("vae step {step} loss={loss:.4f} l1={l1:.4f} psnr={psnr:.2f} kl={kl:.1f} ({seconds:.0f} s)".format(**m))
+        n_done = i + 1
+        if n_done % log_every == 0:
+            record(m, n_done)
+    if m is not None and (not hist or hist[-1]["step"] != n_done):  # the last step is always in the history
+        record(m, n_done)
     params = jax.device_get(state.params)
     if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
         raise FloatingPointError("train_vae: non-finite params after training (lower lr?)")

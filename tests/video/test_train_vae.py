@@ -62,3 +62,16 @@ def test_training_reduces_reconstruction_error_and_scale_whitens():
     x = np.asarray(fr, np.float32) / 127.5 - 1
     mean, _ = encode(state.params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:])))
     np.testing.assert_allclose(np.std(np.asarray(mean, np.float64) * scale), 1.0, rtol=1e-3)
+
+
+def test_train_vae_history_ends_at_the_last_step():
+    """A run shorter than ``log_every`` (a time budget that ends early) still reports its step
+    count and metrics: the last step is always in the history."""
+    from types import SimpleNamespace
+
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=1, steps=3, decode_chunk=2)
+    batches = [SimpleNamespace(arrays={"frames": _clip(i)}) for i in range(5)]
+    logs = []
+    params, vcfg, hist = TV.train_vae(batches, VCFG, cfg, jax.random.PRNGKey(0), log=logs.append, log_every=50)
+    assert [h["step"] for h in hist] == [3] and np.isfinite(hist[-1]["psnr"]) and len(logs) == 1
+    assert vcfg.scaling_factor > 0
