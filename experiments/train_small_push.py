@@ -16,12 +16,12 @@ the optimizer state does not come along: ``--init-pack PACK`` continues from an 
 weights with a fresh optimizer.
 
 Data: ``dreamitate collect --task push_shape --split train --episodes N --out DATA --size
-384x224 --fps 6`` (the episodes are 2.0 s, the clip the model sees).
+384x224 --fps 6 --steps 3`` (each recorded step of 2.0 s is one clip the model sees).
 
-Example (what trained ``assets/checkpoints/push_shape_small``; see experiments/RESULTS.md)::
+Example, one 10-minute GPU job (no checkpoint is shipped yet; see experiments/RESULTS.md)::
 
-    python experiments/train_small_push.py --data data/push_train --out runs/push_small \\
-        --vae-seconds 100 --unet-seconds 360 --export assets/checkpoints/push_shape_small
+    python experiments/train_small_push.py --data data/push_ov --out runs/push_small \\
+        --total-seconds 530 --vae-seconds 110 --export assets/checkpoints/push_shape_small
 """
 
 from __future__ import annotations
