@@ -108,12 +108,12 @@ def main(argv=None) -> int:
     hits = sum(r["hit"] for r in rows)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    tracked = [r["dist_m"] for r in rows if "dist_m" in r]
     res = dict(checkpoint=str(a.checkpoint), n=len(rows), radius_m=a.radius, hit_fraction=hits / max(len(rows), 1),
                untracked=[r["episode"] for r in rows if r["valid_frames"] == 0],
                # an untracked dream counts as infinitely far; a median past them is written as null
                median_dist_m=_finite_or_none(np.median([r.get("dist_m", np.inf) for r in rows])) if rows else None,
-               median_dist_tracked_m=_finite_or_none(np.median(tracked)) if (tracked := [r["dist_m"] for r in rows
-                                                                                         if "dist_m" in r]) else None,
+               median_dist_tracked_m=_finite_or_none(np.median(tracked)) if tracked else None,
                generate_s=round(gen_s, 2), track_s=round(track_s, 2), device=jax.devices()[0].device_kind,
                per_episode=rows)
     atomic_write_text(out / "generations.json", json.dumps(res, indent=1))

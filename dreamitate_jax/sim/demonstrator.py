@@ -218,6 +218,8 @@ _PADDLE_HALF = 0.01  # pusher paddle half-thickness along its push direction (to
 _PADDLE_HALF_W = 0.037  # usable half-width of the 80 mm paddle (tool y)
 _PUSH_Z = 0.18 + 0.002  # tool origin height with the paddle 2 mm above the table
 _PRE = 0.02  # pre-contact standoff behind the face (m)
+_FACE_MIN_LEN = 0.015  # a pushable face is at least this long (m) ...
+_FACE_SLACK = 0.004  # ... and the centroid's line of push passes this far inside its contact
 _V_MAX = 0.35  # fastest push (m/s)
 
 
@@ -263,12 +265,12 @@ def push_faces(boxes: np.ndarray) -> list:
         p0, p1 = v[k], v[(k + 1) % len(v)]
         e = p1 - p0
         length = float(np.linalg.norm(e))
-        if length < 0.015:
+        if length < _FACE_MIN_LEN:
             continue
         e = e / length
         n = np.array([e[1], -e[0]])  # outward for a counter-clockwise hull
         t = float(-p0 @ e)
-        if not 0.004 <= t <= length - 0.004:
+        if not _FACE_SLACK <= t <= length - _FACE_SLACK:
             continue
         m = float(p0 @ n)
         # the material the paddle (80 mm wide) actually touches: a hull edge may bridge a
@@ -282,7 +284,7 @@ def push_faces(boxes: np.ndarray) -> list:
         best = None
         for o in np.linspace(-0.03, 0.03, 61)[np.argsort(np.abs(np.linspace(-0.03, 0.03, 61)))]:
             win = touch & (np.abs(sv - o) <= _PADDLE_HALF_W)
-            if win.any() and sv[win].min() <= -0.004 and sv[win].max() >= 0.004:  # (5 mm before 2026-12-15: Y lacked its arm ends)
+            if win.any() and sv[win].min() <= -_FACE_SLACK and sv[win].max() >= _FACE_SLACK:  # (5 mm before 2026-12-15: Y lacked its arm ends)
                 best = float(o)
                 break
         if best is not None:
