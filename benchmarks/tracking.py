@@ -34,7 +34,7 @@ from dreamitate_jax.tracking.detect import detect_video  # noqa: E402
 from dreamitate_jax.tracking.mesh import make_mesh  # noqa: E402
 from dreamitate_jax.tracking.metrics import rotation_error_deg, translation_error_mm  # noqa: E402
 from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
-from dreamitate_jax.tracking.track import TrackConfig, prepare_meshes, track_stereo_video  # noqa: E402
+from dreamitate_jax.tracking.track import TrackConfig, _track_core, prepare_meshes, track_inputs  # noqa: E402
 
 
 def _painter_clip(rig, T_world):
@@ -62,6 +62,7 @@ def main(argv=None):
     ap.add_argument("--hypotheses", type=int, default=1024)
     ap.add_argument("--fine-size", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compile-only", action="store_true", help="time lowering and XLA compilation, then stop")
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = ap.parse_args(argv)
 
@@ -92,9 +93,25 @@ def main(argv=None):
     bg1, bg2, f1, f2 = f1[0], f2[0], f1[1:], f2[1:]  # frame 0 = the empty scene, given as background
     meshes = prepare_meshes(mesh, cfg)
 
+    # the compile on its own (lower + XLA), then the whole call (detection + device) with it
+    inputs = track_inputs(f1, f2, rig, mesh, None, cfg, bg1, bg2, meshes)
+    t0 = time.time()
+    lowered = _track_core.lower(*inputs)
+    t_lower = time.time() - t0
+    print(f"lowered in {t_lower:.1f} s; compiling", flush=True)
+    t0 = time.time()
+    compiled = lowered.compile()
+    t_compile = time.time() - t0
+    print(f"compiled in {t_compile:.1f} s", flush=True)
+    if args.compile_only:
+        out = {"device": str(jax.devices()[0]), "frames": n, "size": [W, H], "hypotheses": rc.n_hypotheses,
+               "fine_size": rc.fine_size, "lower_s": t_lower, "compile_s": t_compile}
+        print(json.dumps(out, indent=1))
+        return 0
+
     def run():
-        return jax.block_until_ready(track_stereo_video(f1, f2, rig, mesh, config=cfg, background1=bg1,
-                                                        background2=bg2, meshes=meshes))
+        a = track_inputs(f1, f2, rig, mesh, None, cfg, bg1, bg2, meshes)
+        return jax.block_until_ready(compiled(*a[:-1]))
 
     t0 = time.time()
     res = run()
@@ -117,7 +134,8 @@ def main(argv=None):
         "device": str(jax.devices()[0]), "frames": n, "images": 2 * n, "size": [W, H], "renderer": args.renderer,
         "tool": args.tool if args.renderer == "mujoco" else "painter_tool", "fusion": args.fusion,
         "faces_coarse_fine": [meshes[0].num_faces, meshes[1].num_faces], "hypotheses": rc.n_hypotheses,
-        "fine_size": rc.fine_size, "render_s": t_render, "first_call_s": t_first,
+        "fine_size": rc.fine_size, "render_s": t_render, "lower_s": t_lower, "compile_s": t_compile,
+        "first_call_s": t_first,
         "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
         "valid": int(np.asarray(res.valid).sum()),
         "fused_re_deg_median_p90": [float(np.median(re)), float(np.percentile(re, 90))],

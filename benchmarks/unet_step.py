@@ -60,6 +60,13 @@ def parse_args(argv=None):
     ap.add_argument("--channels-last", action="store_true", help="torch model + input in channels_last")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also write a jax.profiler trace of 3 of our steps to DIR (TensorBoard / Perfetto)")
+    ap.add_argument("--fast-norm", action="store_true", help="UNetConfig.fast_norm (one-pass GroupNorm variance)")
+    ap.add_argument("--temporal-conv", default="conv", choices=["conv", "matmul"], help="UNetConfig.temporal_conv")
+    ap.add_argument("--variants", nargs="*", default=[], metavar="V",
+                    help="also time ours with these UNetConfig variants in the same run: fast_norm, matmul, "
+                         "fast_norm+matmul, xla_attention")
+    ap.add_argument("--profile-top", type=int, default=0, metavar="N",
+                    help="with --profile: print the N GPU kernels with the most time per step")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "unet_step.jsonl"))
     return ap.parse_args(argv)
 
@@ -75,6 +82,47 @@ def _median_ms(fn, iters, warmup, sync):
     return statistics.median(ts), ts
 
 
+def _print_top_kernels(trace_dir: str, top: int, steps: int):
+    """Sum the device-side events of the Perfetto trace in ``trace_dir`` by name; print the
+    ``top`` names by time per step and the totals of a few kernel families."""
+    import glob
+    import gzip
+    import re
+    from collections import defaultdict
+
+    files = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    if not files:
+        print("no perfetto trace found", flush=True)
+        return
+    with gzip.open(files[-1], "rt") as f:
+        ev = json.load(f)
+    ev = ev["traceEvents"] if isinstance(ev, dict) else ev
+    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {p for p, n in pname.items() if "GPU" in n or "gpu" in n or "/device:" in n}
+    if not dev:
+        print(f"no device process in the trace; processes: {sorted(set(pname.values()))[:20]}", flush=True)
+        return
+    tot = defaultdict(float)
+    for e in ev:
+        if e.get("ph") == "X" and e.get("pid") in dev and "dur" in e:
+            tot[e["name"]] += float(e["dur"]) / 1e3 / steps  # ms per step
+    fam = defaultdict(float)
+    pats = [("gemm/matmul", r"gemm|cublas|xmma|cutlass|matmul|dot"), ("conv", r"conv|implicit|wgrad|dgrad|fprop"),
+            ("attention", r"fmha|flash|attention|cudnn.*sdpa|sdpa"), ("reduce fusion", r"reduce|reduction"),
+            ("other fusion", r"fusion|loop|input_")]
+    for name, ms in tot.items():
+        for fam_name, pat in pats:
+            if re.search(pat, name, re.I):
+                fam[fam_name] += ms
+                break
+        else:
+            fam["other"] += ms
+    print(f"device time per step: {sum(tot.values()):.2f} ms over {len(tot)} kernel names; families: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in sorted(fam.items(), key=lambda kv: -kv[1])), flush=True)
+    for name, ms in sorted(tot.items(), key=lambda kv: -kv[1])[:top]:
+        print(f"  {ms:8.3f} ms  {name[:150]}", flush=True)
+
+
 def main(argv=None):
     args = parse_args(argv)
     if args.small:
@@ -83,7 +131,8 @@ def main(argv=None):
         args.iters, args.warmup = min(args.iters, 3), 1
     else:
         cfg = UNetConfig.svd_xt()
-    cfg = dataclasses.replace(cfg, dtype=args.dtype, attention_impl=args.attention)
+    cfg = dataclasses.replace(cfg, dtype=args.dtype, attention_impl=args.attention, fast_norm=args.fast_norm,
+                              temporal_conv=args.temporal_conv)
     B, T, H, W = args.batch, args.frames, args.height // 8, args.width // 8
     dev = jax.devices()[0]
     print(f"jax {jax.__version__} on {dev.platform}:{dev.device_kind}; "
@@ -140,13 +189,38 @@ def main(argv=None):
                                    lambda o: o.block_until_ready())
     out_ours = np.asarray(compiled(params, *xs))
     if args.profile:
-        with jax.profiler.trace(args.profile):
+        with jax.profiler.trace(args.profile, create_perfetto_trace=bool(args.profile_top)):
             for _ in range(3):
                 compiled(params, *xs).block_until_ready()
         print(f"profile written to {args.profile}", flush=True)
+        if args.profile_top:
+            _print_top_kernels(args.profile, args.profile_top, steps=3)
     print(f"ours (jax jit, {args.dtype}, attention={args.attention}): {ours_ms:.2f} ms/step "
           f"(compile {compile_s:.1f}s)" + (f", {flops / 1e9:.1f} GFLOP/step -> {flops / ours_ms / 1e9:.2f} TFLOP/s"
                                            if flops else ""), flush=True)
+
+    variants = {}
+    for v in args.variants:
+        kw = {}
+        for part in v.split("+"):
+            if part == "fast_norm":
+                kw["fast_norm"] = True
+            elif part == "matmul":
+                kw["temporal_conv"] = "matmul"
+            elif part == "xla_attention":
+                kw["attention_impl"] = "xla"
+            else:
+                raise SystemExit(f"--variants: unknown part {part!r}")
+        vstep = jax.jit(lambda p, x, t, c, a, m=SpatioTemporalUNet(dataclasses.replace(cfg, **kw)):
+                        m.apply({"params": p}, x, t, c, a))
+        t0 = time.perf_counter()
+        vc = vstep.lower(params, *xs).compile()
+        vcs = time.perf_counter() - t0
+        v_ms, v_all = _median_ms(lambda: vc(params, *xs), args.iters, args.warmup, lambda o: o.block_until_ready())
+        v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))
+        variants[v] = dict(ms=round(v_ms, 3), ms_all=[round(t, 3) for t in v_all], compile_s=round(vcs, 1),
+                           rel_l2_vs_default=v_rel)
+        print(f"ours variant {v}: {v_ms:.2f} ms/step (compile {vcs:.1f}s; rel L2 vs default {v_rel:.1e})", flush=True)
 
     rec = dict(
         bench="unet_step", date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -155,6 +229,7 @@ def main(argv=None):
         jax=jax.__version__, jax_device=f"{dev.platform}:{dev.device_kind}",
         ours_ms=round(ours_ms, 3), ours_ms_all=[round(t, 3) for t in ours_all], ours_compile_s=round(compile_s, 1),
         flops_per_step=flops, ours_tflops=round(flops / ours_ms / 1e9, 2) if flops else None,
+        fast_norm=cfg.fast_norm, temporal_conv=cfg.temporal_conv, variants=variants,
     )
 
     # ---- diffusers --------------------------------------------------------------------------

@@ -24,19 +24,31 @@ from dreamitate_jax.collect import episode_seed
 from dreamitate_jax.sim import demonstrator as dm
 
 
-def demo_rates(task: str, split: str, n: int, seed: int, push_steps: int = 1) -> dict:
+def _one(args):
+    task, s, split, cfg = args
+    try:
+        r = dm.run_demonstration(task, s, split, cfg=cfg)
+    except RuntimeError:
+        return None
+    return bool(r.success), {k: float(v) for k, v in r.metrics.items() if isinstance(v, (float, bool))}
+
+
+def demo_rates(task: str, split: str, n: int, seed: int, push_steps: int = 1,
+               workers: int = 1) -> dict:
     t0 = time.time()
-    cfg = dm.DemoConfig(steps=push_steps if task == "push_shape" else 1)
-    ok, errors, extra = 0, 0, []
-    for i in range(n):
-        s = episode_seed(seed, i)
-        try:
-            r = dm.run_demonstration(task, s, split, cfg=cfg)
-        except RuntimeError:
-            errors += 1
-            continue
-        ok += r.success
-        extra.append({k: float(v) for k, v in r.metrics.items() if isinstance(v, (float, bool))})
+    push = task == "push_shape"
+    cfg = dm.DemoConfig(steps=push_steps if push else 1)
+    jobs = [(task, episode_seed(seed, i), split, cfg) for i in range(n)]
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            outs = pool.map(_one, jobs, chunksize=1)
+    else:
+        outs = [_one(j) for j in jobs]
+    ok = sum(o[0] for o in outs if o is not None)
+    errors = sum(o is None for o in outs)
+    extra = [o[1] for o in outs if o is not None]
     keys = extra[0].keys() if extra else []
     means = {k: float(np.mean([e[k] for e in extra])) for k in keys}
     row = dict(n=n, success=ok, rate=ok / n, no_plan=errors, seconds=round(time.time() - t0, 1), **means)
@@ -85,11 +97,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--push-steps", type=int, default=1,
                    help="push-shape: demonstration steps (clip windows) per episode (DemoConfig.steps)")
+    p.add_argument("--workers", type=int, default=1, help="scenes simulated in parallel processes")
     a = p.parse_args(argv)
     summary = {}
     for task in a.tasks:
         for split in a.splits:
-            row = demo_rates(task, split, a.n, a.seed, a.push_steps)
+            row = demo_rates(task, split, a.n, a.seed, a.push_steps, a.workers)
             summary[f"{task}/{split}"] = row
             print(task, split, json.dumps(row), flush=True)
     if a.scooping_expert:

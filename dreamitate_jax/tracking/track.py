@@ -52,7 +52,7 @@ from .refine import (
     view_crop,
 )
 
-__all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo"]
+__all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo", "track_inputs"]
 
 
 @dataclass(frozen=True)
@@ -290,6 +290,15 @@ def track_stereo_video(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, *, conf
         raise ValueError("track_stereo_video: mesh must be a tracking.mesh.Mesh (use load_mesh)")
     if cfg.fusion not in ("joint", "midpoint"):
         raise ValueError(f"TrackConfig.fusion must be 'joint' or 'midpoint', got {cfg.fusion!r}")
+    return _track_core(*track_inputs(f1, f2, rig, mesh, tool_rgb, cfg, background1, background2, meshes))
+
+
+def track_inputs(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, cfg: TrackConfig = TrackConfig(),
+                 background1=None, background2=None, meshes=None):
+    """Host side of :func:`track_stereo_video` (mesh decimation, detection, observations):
+    the arguments ``(mesh_c, mesh_f, obs, rotations, rig, cfg)`` of its jitted core, e.g. to
+    time the compile on its own (``_track_core.lower(*args).compile()``)."""
+    f1, f2 = np.asarray(frames1), np.asarray(frames2)
     mesh_c, mesh_f = prepare_meshes(mesh, cfg) if meshes is None else meshes
     dets = detect_stereo(f1, f2, tool_rgb, cfg.detect, background1, background2)
     cams = [np.array([c.fx, c.fy, c.cx, c.cy], np.float32) for c in (rig.cam1, rig.cam2)]
@@ -303,4 +312,4 @@ def track_stereo_video(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, *, conf
         cam=np.stack([np.broadcast_to(c, (T_len, 4)) for c in cams]),
     )
     rotations = jnp.asarray(super_fibonacci_rotations(cfg.refine.n_hypotheses))
-    return _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg)
+    return mesh_c, mesh_f, obs, rotations, rig, cfg

@@ -103,6 +103,11 @@ class UNetConfig:
       attention_impl: passed to ``jax.nn.dot_product_attention``; None / "auto" picks
         "cudnn" on GPU for bf16/fp16 with a supported head dim (falling back to "xla" if
         cuDNN refuses the shape) and "xla" elsewhere (jax's own None means XLA).
+      fast_norm: GroupNorm variance as E[x^2] - E[x]^2 in one pass over x (fp32; flax's
+        ``use_fast_variance``) instead of the two-pass E[(x - mean)^2].
+      temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
+        "matmul" -- as three (C_in x C_out) matmuls over frame-shifted inputs summed in fp32
+        (same params, same result).
     """
 
     in_channels: int = 8
@@ -125,6 +130,8 @@ class UNetConfig:
     param_dtype: Any = "float32"
     remat: bool = False
     attention_impl: str | None = "auto"
+    fast_norm: bool = False
+    temporal_conv: str = "conv"
 
     def __post_init__(self):
         n = len(self.block_out_channels)
@@ -160,6 +167,8 @@ class UNetConfig:
             raise ValueError(
                 f"UNetConfig.temporal_context: {self.temporal_context!r}, expected one of {_TEMPORAL_CONTEXT_MODES}"
             )
+        if self.temporal_conv not in ("conv", "matmul"):
+            raise ValueError(f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv' or 'matmul'")
         if self.attention_impl not in _ATTENTION_IMPLS:
             raise ValueError(f"UNetConfig.attention_impl: {self.attention_impl!r}, expected one of {_ATTENTION_IMPLS}")
         for name in ("dtype", "param_dtype"):
@@ -317,11 +326,12 @@ def timestep_embedding(t, dim: int, max_period: float = 10000.0):
     return emb
 
 
-def _group_norm(x, name: str, groups: int, eps: float, param_dtype, out_dtype):
-    """GroupNorm with fp32 statistics. x (N, ..., C): stats over all axes but N, per group."""
+def _group_norm(x, name: str, groups: int, eps: float, param_dtype, out_dtype, fast: bool = False):
+    """GroupNorm with fp32 statistics. x (N, ..., C): stats over all axes but N, per group
+    (``fast``: the one-pass variance, see ``UNetConfig.fast_norm``)."""
     y = nn.GroupNorm(
         num_groups=groups, epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype,
-        use_fast_variance=False, name=name,
+        use_fast_variance=fast, name=name,
     )(x.astype(jnp.float32))
     return y.astype(out_dtype)
 
@@ -405,19 +415,21 @@ class ResnetBlock2D(nn.Module):
     groups: int = 32
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    fast_norm: bool = False
 
     @nn.compact
     def __call__(self, x, temb):
         B, T, H, W, C = x.shape
         conv = lambda feats, k, name: nn.Conv(  # noqa: E731
             feats, (k, k), padding=((k // 2, k // 2),) * 2, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
-        h = _group_norm(x.reshape(B * T, H, W, C), "norm1", self.groups, self.eps, self.param_dtype, self.dtype)
+        h = _group_norm(x.reshape(B * T, H, W, C), "norm1", self.groups, self.eps, self.param_dtype, self.dtype,
+                        self.fast_norm)
         h = conv(self.out_channels, 3, "conv1")(nn.silu(h)).reshape(B, T, H, W, self.out_channels)
         t = nn.Dense(self.out_channels, dtype=self.dtype, param_dtype=self.param_dtype,
                      name="time_emb_proj")(nn.silu(temb).astype(self.dtype))
         h = h + t[:, None, None, None, :]
         h = _group_norm(h.reshape(B * T, H, W, self.out_channels), "norm2", self.groups, self.eps,
-                        self.param_dtype, self.dtype)
+                        self.param_dtype, self.dtype, self.fast_norm)
         h = conv(self.out_channels, 3, "conv2")(nn.silu(h)).reshape(B, T, H, W, self.out_channels)
         if C != self.out_channels:
             x = conv(self.out_channels, 1, "conv_shortcut")(x.astype(self.dtype))
@@ -435,23 +447,49 @@ class TemporalResnetBlock(nn.Module):
     groups: int = 32
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    fast_norm: bool = False
+    temporal_conv: str = "conv"
 
     @nn.compact
     def __call__(self, x, temb):
         C = x.shape[-1]
-        conv = lambda feats, k, name: nn.Conv(  # noqa: E731
-            feats, (k, 1, 1), padding=((k // 2, k // 2), (0, 0), (0, 0)), dtype=self.dtype,
-            param_dtype=self.param_dtype, name=name)
-        h = _group_norm(x, "norm1", self.groups, self.eps, self.param_dtype, self.dtype)
+
+        def conv(feats, k, name):
+            if k == 3 and self.temporal_conv == "matmul":
+                return _TemporalConv3(feats, self.dtype, self.param_dtype, name=name)
+            return nn.Conv(feats, (k, 1, 1), padding=((k // 2, k // 2), (0, 0), (0, 0)), dtype=self.dtype,
+                           param_dtype=self.param_dtype, name=name)
+
+        h = _group_norm(x, "norm1", self.groups, self.eps, self.param_dtype, self.dtype, self.fast_norm)
         h = conv(self.out_channels, 3, "conv1")(nn.silu(h))
         t = nn.Dense(self.out_channels, dtype=self.dtype, param_dtype=self.param_dtype,
                      name="time_emb_proj")(nn.silu(temb).astype(self.dtype))
         h = h + t[:, None, None, None, :]
-        h = _group_norm(h, "norm2", self.groups, self.eps, self.param_dtype, self.dtype)
+        h = _group_norm(h, "norm2", self.groups, self.eps, self.param_dtype, self.dtype, self.fast_norm)
         h = conv(self.out_channels, 3, "conv2")(nn.silu(h))
         if C != self.out_channels:
             x = conv(self.out_channels, 1, "conv_shortcut")(x.astype(self.dtype))
         return x.astype(self.dtype) + h
+
+
+class _TemporalConv3(nn.Module):
+    """A 3x1x1 convolution along T (padding 1) as three matmuls over frame-shifted inputs,
+    summed in fp32. Params as ``nn.Conv``'s: ``kernel (3, 1, 1, C_in, C_out)``, ``bias``."""
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):  # (B, T, H, W, C_in) -> (B, T, H, W, C_out)
+        T, C = x.shape[1], x.shape[-1]
+        k = self.param("kernel", nn.initializers.lecun_normal(), (3, 1, 1, C, self.features), self.param_dtype)
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
+        x = x.astype(self.dtype)
+        xp = jnp.pad(x, ((0, 0), (1, 1), (0, 0), (0, 0), (0, 0)))
+        y = sum(jnp.einsum("bthwc,co->bthwo", xp[:, j:j + T], k[j, 0, 0].astype(self.dtype),
+                           preferred_element_type=jnp.float32) for j in range(3))
+        return (y + b.astype(jnp.float32)).astype(self.dtype)
 
 
 class SpatioTemporalResBlock(nn.Module):
@@ -462,13 +500,15 @@ class SpatioTemporalResBlock(nn.Module):
     groups: int = 32
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    fast_norm: bool = False
+    temporal_conv: str = "conv"
 
     @nn.compact
     def __call__(self, x, temb):  # x (B,T,H,W,Cin), temb (B, D) -> (B,T,H,W,Cout)
         kw = dict(out_channels=self.out_channels, eps=self.eps, groups=self.groups, dtype=self.dtype,
-                  param_dtype=self.param_dtype)
+                  param_dtype=self.param_dtype, fast_norm=self.fast_norm)
         h = ResnetBlock2D(name="spatial_res_block", **kw)(x, temb)
-        ht = TemporalResnetBlock(name="temporal_res_block", **kw)(h, temb)
+        ht = TemporalResnetBlock(name="temporal_res_block", temporal_conv=self.temporal_conv, **kw)(h, temb)
         return AlphaBlender(0.5, self.param_dtype, name="time_mixer")(h, ht)
 
 
@@ -615,6 +655,7 @@ class TransformerSpatioTemporalModel(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
+    fast_norm: bool = False
 
     @nn.compact
     def __call__(self, x, context):
@@ -624,7 +665,8 @@ class TransformerSpatioTemporalModel(nn.Module):
         dense = lambda feats, name: nn.Dense(feats, dtype=self.dtype, param_dtype=self.param_dtype,  # noqa: E731
                                              name=name)
         residual = x
-        h = _group_norm(x.reshape(B * T, H, W, C), "norm", self.groups, 1e-6, self.param_dtype, self.dtype)
+        h = _group_norm(x.reshape(B * T, H, W, C), "norm", self.groups, 1e-6, self.param_dtype, self.dtype,
+                        self.fast_norm)
         h = dense(inner, "proj_in")(h.reshape(B, T, H * W, C))
         # frame-index position embedding, (T, C)
         pos = TimestepEmbedding(4 * C, C, self.param_dtype, name="time_pos_embed")(
@@ -688,9 +730,10 @@ class _Block(nn.Module):
         Res = nn.remat(SpatioTemporalResBlock) if cfg.remat else SpatioTemporalResBlock
         Tr = nn.remat(TransformerSpatioTemporalModel) if cfg.remat else TransformerSpatioTemporalModel
         res = lambda i: Res(self.out_channels, self.eps, cfg.norm_num_groups, dt, pdt,  # noqa: E731
-                            name=f"resnets_{i}")
+                            cfg.fast_norm, cfg.temporal_conv, name=f"resnets_{i}")
         attn = lambda i: Tr(self.heads, self.transformer_layers, cfg.temporal_context,  # noqa: E731
-                            cfg.norm_num_groups, dt, pdt, cfg.attention_impl, name=f"attentions_{i}")
+                            cfg.norm_num_groups, dt, pdt, cfg.attention_impl, cfg.fast_norm,
+                            name=f"attentions_{i}")
         return res, attn, dt, pdt
 
     @nn.compact
@@ -803,7 +846,8 @@ class SpatioTemporalUNet(nn.Module):
                        not final, name=f"up_blocks_{i}")(x, emb, context, mine, size)
 
         # 5. out
-        x = _group_norm(x.reshape(B * T, H, W, c0), "conv_norm_out", cfg.norm_num_groups, 1e-5, pdt, dt)
+        x = _group_norm(x.reshape(B * T, H, W, c0), "conv_norm_out", cfg.norm_num_groups, 1e-5, pdt, dt,
+                        cfg.fast_norm)
         x = nn.Conv(cfg.out_channels, (3, 3), padding=((1, 1), (1, 1)), dtype=dt, param_dtype=pdt,
                     name="conv_out")(nn.silu(x))
         return x.reshape(B, T, H, W, cfg.out_channels).astype(jnp.float32)

@@ -5,13 +5,16 @@ cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 for stage in ${STAGES:-track sim train unet}; do
   case $stage in
     track) cmd="python3 benchmarks/tracking.py --out $OUT/tracking.json";;
+    trackc) cmd="python3 benchmarks/tracking.py --compile-only";;  # compile time alone (try NO_XLA_DEFAULTS=1)
     sim) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 1024 4096 16384 --steps 200";;
+    sim4k) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
+    unetv) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm matmul fast_norm+matmul --profile /tmp/unet_prof --profile-top 25 --out $OUT/unet_step.jsonl";;
     *) echo "unknown stage $stage"; continue;;
   esac
   echo "== $stage at $(elapsed) s: $cmd" | tee -a "$OUT/bench.log"
-  timeout -s INT ${TMO:-240} $cmd 2>&1 | tee -a "$OUT/bench.log" | grep --line-buffered -E '^\{|rror|Traceback|ms|steps/s|slow' | tail -30
+  tmo_var="TMO_$stage"; timeout -s INT ${!tmo_var:-${TMO:-240}} $cmd 2>&1 | tee -a "$OUT/bench.log" | grep --line-buffered -E '^\{|rror|Traceback|ms|steps/s|slow|compiled|lowered|took' | tail -30
 done
 echo "total $(elapsed) s"

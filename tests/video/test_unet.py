@@ -171,6 +171,18 @@ def test_per_frame_temporal_mode_odd_size_remat_parity(ref):
     assert jax.tree_util.tree_structure(g) == jax.tree_util.tree_structure(params)
 
 
+@pytest.mark.parity
+def test_fast_norm_and_matmul_temporal_conv_parity(ref):
+    """The speed variants (one-pass GroupNorm variance, the 3x1x1 temporal convs as matmuls)
+    load the same weights and still match diffusers."""
+    model, d, _, _ = ref
+    cfg, params = weights.load_unet(d, fast_norm=True, temporal_conv="matmul")
+    x, ts, ctx, ids = _inputs(np.random.default_rng(4), B=1, T=5, H=8, W=8, L=3, D=32, per_frame=False)
+    want = _torch_ref(model, x, ts, ctx, ids)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+
+
 def test_svd_param_count():
     """svd()/svd_xt() have exactly SVD's 1,524,623,082 params (jax.eval_shape, nothing allocated)."""
     n = count_params(param_shapes(UNetConfig.svd()))
