@@ -80,7 +80,13 @@ class DemoConfig:
     covered time, replanning from the shape's pose, and withdraws.  The recording stops at the
     first window boundary where the shape sits on its target (IoU >= 0.85 and yaw error <= 7
     deg: the person sees it is done) or after the last window; success is the task metric at the
-    end of the episode, as for one step."""
+    end of the episode, as for one step.
+
+    push_lookahead (push-shape only): the person's foresight -- before each push, this many of
+    the planner's cheapest plans (and variants of them, short corrective pushes with the
+    paddle's end, and stopping) are played out in a copy of the world and one of those with
+    the best outcome is taken (``_PushShapeDemo._choose_imagined``); 0 -- the planner's choice
+    alone (how the demonstrations were made before 2026-12-15's session 5)."""
 
     fps: float = 30.0
     duration_s: float | None = None
@@ -89,6 +95,7 @@ class DemoConfig:
     tremor_deg: float = 0.3
     hand: bool = True
     steps: int = 1
+    push_lookahead: int = 12
 
 
 class DemoResult(NamedTuple):
@@ -221,6 +228,9 @@ _PRE = 0.02  # pre-contact standoff behind the face (m)
 _FACE_MIN_LEN = 0.015  # a pushable face is at least this long (m) ...
 _FACE_SLACK = 0.004  # ... and the centroid's line of push passes this far inside its contact
 _V_MAX = 0.35  # fastest push (m/s)
+_NUDGE_HALF = 0.04  # the paddle's half-width: its end face is this far from the tool axis (tool y)
+_NUDGE_MAX = 0.04  # longest nudge (m)
+_IMAGINE_TEMP = 0.1  # outcome-error scale of the choice among imagined plans (see _error)
 
 
 def _box_corners2d(boxes: np.ndarray) -> np.ndarray:
@@ -383,6 +393,126 @@ def _push_segments(obj_pose, push, v: float, jitter: Callable[[], float]):
     return segs, (p_pre + up, y_pre)
 
 
+def _footprint_points(boxes, res: float = 0.0015):
+    """A ``res`` grid over the footprint's extent (object frame) and which points lie inside."""
+    from dreamitate_jax.sim.tasks import push_shape as ps
+
+    return ps._footprint_grid(np.asarray(boxes)[np.asarray(boxes)[:, 2] > 0], res=res)
+
+
+def _footprint_iou(pts, boxes, a, b) -> float:
+    """Top-down IoU of a footprint at poses ``a`` and ``b`` (x, y, yaw) from ``pts (N, 2)``,
+    points spread evenly over it (object frame): with f the fraction of the points at ``a``
+    that fall inside the footprint at ``b``, IoU = f / (2 - f) (both have the same area)."""
+    ca, sa = math.cos(a[2]), math.sin(a[2])
+    cb, sb = math.cos(b[2]), math.sin(b[2])
+    w = pts @ np.array([[ca, sa], [-sa, ca]]) + np.asarray(a[:2], float)  # to the world
+    q = (w - np.asarray(b[:2], float)) @ np.array([[cb, -sb], [sb, cb]])  # into b's frame
+    f = float(np.mean(_inside_boxes(boxes, q)))
+    return f / (2.0 - f)
+
+
+def _first_material(boxes, q, n, reach: float = 0.045):
+    """The first point of the footprint on the line from hull point ``q`` inwards (along
+    ``-n``), within ``reach`` (a hull edge may bridge a concavity); None if there is none."""
+    depth = np.linspace(0.0, reach, int(round(reach / 0.0005)) + 1)
+    hit = _inside_boxes(boxes, q[None] - (depth[:, None] + 0.001) * n[None])
+    return q - depth[int(np.argmax(hit))] * n if hit.any() else None
+
+
+def _nudges(hull, boxes, cur, tgt) -> list:
+    """Short corrective pushes with the paddle's end (its 20 mm side, so any hull edge will do,
+    not only the faces a flat paddle can push stably): for every hull edge that the centroid
+    projects onto and whose push direction is within 35 deg of the remaining offset, the push
+    through the centroid along that direction by the offset's projection (3 mm .. 4 cm).
+    Returned as push tuples ``(alpha, 0, S, 0, 0, "nudge", (cx, cy))`` (object frame contact)."""
+    dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
+    c, s_ = math.cos(cur[2]), math.sin(cur[2])
+    out = []
+    for k in range(len(hull)):
+        p0, p1 = hull[k], hull[(k + 1) % len(hull)]
+        e = p1 - p0
+        L = float(np.linalg.norm(e))
+        if L < 1e-6:
+            continue
+        e = e / L
+        n = np.array([e[1], -e[0]])  # outward
+        t = float(-p0 @ e)
+        if not _FACE_SLACK <= t <= L - _FACE_SLACK:
+            continue
+        contact = _first_material(boxes, p0 + t * e, n)  # on the centroid's line
+        if contact is None:
+            continue
+        alpha = math.atan2(-n[1], -n[0])
+        u = np.array([c * math.cos(alpha) - s_ * math.sin(alpha), s_ * math.cos(alpha) + c * math.sin(alpha)])
+        S = float(dp @ u)
+        if not 0.003 <= S <= _NUDGE_MAX or abs(float(dp[0] * u[1] - dp[1] * u[0])) > S * math.tan(math.radians(35)):
+            continue
+        out.append((alpha, 0.0, S, 0.0, 0.0, "nudge", (float(contact[0]), float(contact[1]))))
+    return out
+
+
+def _twists(hull, boxes, cur, tgt, sym: int) -> list:
+    """Short pushes with the paddle's end off the centroid's line, which turn the shape the way
+    its yaw error asks (the torque's sign), for a yaw error > 2 deg: on every hull edge, contact
+    20 or 35 mm either side of the centroid's foot, pushed 4, 8 or 12 mm. Same tuples as
+    :func:`_nudges`."""
+    period = 2 * math.pi / sym
+    dth = float((tgt[2] - cur[2] + period / 2) % period - period / 2)
+    if abs(dth) < math.radians(2.0):
+        return []
+    out = []
+    for k in range(len(hull)):
+        p0, p1 = hull[k], hull[(k + 1) % len(hull)]
+        e = p1 - p0
+        L = float(np.linalg.norm(e))
+        if L < 0.02:
+            continue
+        e = e / L
+        n = np.array([e[1], -e[0]])
+        t0 = float(-p0 @ e)
+        alpha = math.atan2(-n[1], -n[0])
+        u = -n
+        for off in (-0.035, -0.02, 0.02, 0.035):
+            t = t0 + off
+            if not 0.005 <= t <= L - 0.005:
+                continue
+            q = _first_material(boxes, p0 + t * e, n)
+            if q is None:
+                continue
+            if math.copysign(1.0, q[0] * u[1] - q[1] * u[0]) != math.copysign(1.0, dth):
+                continue
+            out += [(alpha, 0.0, S, 0.0, 0.0, "nudge", (float(q[0]), float(q[1]))) for S in (0.004, 0.008, 0.012)]
+    return out
+
+
+def _nudge_segments(obj_pose, nudge, v: float):
+    """Segments of a nudge (see :func:`_nudges`): the paddle turned 90 deg, its end face on the
+    contact point, pushed straight by S, backed off and lifted."""
+    alpha, S, (px, py) = nudge[0], nudge[2], nudge[6]
+    th = obj_pose[2]
+    h = th + alpha
+    c, s_ = math.cos(th), math.sin(th)
+    contact = np.asarray(obj_pose[:2], float) + np.array([c * px - s_ * py, s_ * px + c * py])
+    yaw = h - math.pi / 2  # tool +y (the paddle's end) leads
+
+    def tool(sig):
+        return np.array([*(contact + (sig - _NUDGE_HALF - 0.001) * _dir(h)), _PUSH_Z]), yaw
+
+    p_pre, _ = tool(-_PRE)
+    up = np.array([0, 0, 0.035])
+    p_end, _ = tool(S)
+    p_back = p_end - np.array([*(_dir(h) * 0.012), 0.0])
+    segs = [_Seg(0.12, _line(p_pre + up, yaw, p_pre, yaw)),
+            _Seg((S + _PRE) / v, lambda s, d=None: tool(-_PRE + s * (S + _PRE))),
+            _Seg(0.12, _line(p_end, yaw, p_back + up, yaw))]
+    return segs, (p_pre + up, yaw)
+
+
+def _segments(obj_pose, push, v: float):
+    return _nudge_segments(obj_pose, push, v) if len(push) > 5 else _push_segments(obj_pose, push, v, lambda: 1.0)
+
+
 class _PushShapeDemo:
     # elliptic friction cones: with pyramidal ones (and soft contacts) a foam shape under the
     # paddle slipped sideways along it -- median 9-14 mm per push of 5-20 cm, up to 5 cm -- and
@@ -395,12 +525,21 @@ class _PushShapeDemo:
         self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
         self.qadr = m.jnt_qposadr[m.joint("shape_free").id]
         self.faces = push_faces(np.asarray(self.meta["boxes"]))
+        P, inside = _footprint_points(np.asarray(self.meta["boxes"]))
+        self._pts = P[inside]
+        self.hull = _convex_hull(_box_corners2d(np.asarray(self.meta["boxes"], np.float64)))
         self.sym = int(self.meta["symmetry"])
         self.v_pref = rng.uniform(0.09, 0.15)
         self.n_pushes = 0
         self.step, self.step_pushes = 0, 0
-        self.multi_step = False  # set by the runner for multi-step episodes
+        self.multi_step = False  # set by the runner for multi-step episodes ...
+        self.n_steps = 1  # ... of this many steps
         self.choices = []
+        self.lookahead = 0  # plans played out before each push (set by the runner; 0: none)
+        self._d_sim = mujoco.MjData(m)
+        self._tool_mocap = m.body_mocapid[m.body(tool_body_names(scene)[0]).id]
+        hb = hand_body_names(scene)[0]
+        self._hand_mocap = [m.body_mocapid[m.body(hb).id]] if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, hb) >= 0 else []
 
     def begin_step(self, k: int, t_end: float):
         """Start demonstration step ``k`` (multi-step episodes), its motion ending by ``t_end``."""
@@ -419,13 +558,94 @@ class _PushShapeDemo:
         w, x, y, z = q[3:]
         return np.array([q[0], q[1], math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
 
-    def _choose(self, cur, max_pushes):
+    def _choose(self, cur, max_pushes, d=None, left=None, first=True, allow_none=False):
         plans = _plan_pushes(cur, self.meta["target"], self.faces, self.sym, self.rng, max_pushes)
+        if d is not None and self.lookahead > 0 and (plans or allow_none):  # (nudges need no plan)
+            return self._choose_imagined(d, plans, np.array([p[0] for p in plans]), left, first, allow_none)
         if not plans:
             return None
         costs = np.array([p[0] for p in plans])
         w = np.exp(-(costs - costs.min()) / 0.015)
         return plans[int(self.rng.choice(len(plans), p=w / w.sum()))][1]
+
+    def _choose_imagined(self, d, plans, costs, left, first, allow_none):
+        """The person's foresight. Candidates: the ``lookahead`` cheapest plans; variants of
+        their first push (a 1.6x sharper turn -- arcs under-turn some faces -- and the paddle
+        12 mm either side, a pivoting push); short pushes with the paddle's end (:func:`_nudges`,
+        :func:`_twists`: the corrections a flat face cannot make on shapes with one or two
+        stable faces); with ``allow_none``, pushing no more (``[]``). Each is played out in a
+        copy of the world (:meth:`_imagine`), and one is drawn among those whose outcome is
+        near the best (softmax over :meth:`_error`, ``_IMAGINE_TEMP``)."""
+        cands = [plans[i][1] for i in np.argsort(costs, kind="stable")[: self.lookahead]]
+        for pushes in list(cands):
+            a, m_, S, dth, o = pushes[0]
+            if abs(dth) > math.radians(3.0):
+                cands.append([(a, m_, S, 1.6 * dth, o)] + pushes[1:])
+            for do in (-0.012, 0.012):
+                cands.append([(a, m_, S, dth, o + do)] + pushes[1:])
+        cur = self.pose(d)
+        boxes = np.asarray(self.meta["boxes"])
+        cands += [[nd] for nd in _nudges(self.hull, boxes, cur, self.meta["target"])
+                  + _twists(self.hull, boxes, cur, self.meta["target"], self.sym)]
+        outcome = []
+        for pushes in cands:
+            v = self._fit_speed(pushes, left, first) if left is not None else self.v_pref
+            if v is None and len(pushes) > 1:
+                v = self._fit_speed(pushes[:1], left, first)
+            outcome.append(self._imagine(d, pushes, _V_MAX if v is None else v))
+        if allow_none:  # [] = push no more
+            cands.append([])
+            outcome.append(self._error(self.pose(d)))
+        outcome = np.array(outcome)
+        w = np.exp(-(outcome - outcome.min()) / _IMAGINE_TEMP)
+        return cands[int(self.rng.choice(len(cands), p=w / w.sum()))]
+
+    def _error(self, pose) -> float:
+        """How far ``pose (3,)`` is from success, in the task's terms: (1 - IoU) / 0.05 + yaw
+        error / 10 deg, + 1 per deg of yaw error beyond 8 deg; the IoU of the footprints seen
+        from above (:func:`_footprint_iou`; the task's camera-1 IoU costs ~0.2 s a call)."""
+        tgt = np.asarray(self.meta["target"], float)
+        period = 2 * math.pi / self.sym
+        rot = math.degrees(abs((pose[2] - tgt[2] + period / 2) % period - period / 2))
+        iou = _footprint_iou(self._pts, np.asarray(self.meta["boxes"]), pose, tgt)
+        return (1.0 - iou) / 0.05 + rot / 10.0 + max(0.0, rot - 8.0)
+
+    def _imagine(self, d, pushes, v) -> float:
+        """Play ``pushes`` out from state ``d`` in a scratch copy of the world (the hand out of
+        the way, no tremor; pushes after the first replanned from the imagined state, as the
+        runner will) and let it settle; returns :meth:`_error` of where the shape ends."""
+        m, ds = self.m, self._d_sim
+        mujoco.mj_copyData(ds, m, d)
+        for h in self._hand_mocap:
+            ds.mocap_pos[h] = PARK_POS + np.array([0.2, 0.0, 0.0])
+        q = np.zeros(4)
+
+        def put(p, yaw):
+            mujoco.mju_mat2Quat(q, _tool_R(yaw).reshape(-1))
+            ds.mocap_pos[self._tool_mocap] = p
+            ds.mocap_quat[self._tool_mocap] = q
+
+        dt = m.opt.timestep
+        tgt = np.asarray(self.meta["target"], float)
+        cur = self.pose(ds)
+        for j, push in enumerate(pushes):
+            if j > 0:  # replanned from the imagined state, as the runner will
+                nxt = _plan_pushes(cur, tgt, self.faces, self.sym, self.rng, 1)
+                if not nxt:
+                    break
+                push = min(nxt, key=lambda c: c[0])[1][0]
+            segs, start = _segments(cur, push, v)
+            put(*start)
+            for seg in segs:
+                n = max(1, int(round(seg.dur / dt)))
+                for k in range(1, n + 1):
+                    put(*seg.fn(k / n if seg.raw else float(min_jerk(k / n)), ds))
+                    mujoco.mj_step(m, ds)
+            cur = self.pose(ds)
+        ds.mocap_pos[self._tool_mocap] = PARK_POS
+        for _ in range(int(0.25 / dt)):  # let it come to rest
+            mujoco.mj_step(m, ds)
+        return self._error(self.pose(ds))
 
     @staticmethod
     def _plan_time(pushes, v, transfer_first: bool):
@@ -456,25 +676,30 @@ class _PushShapeDemo:
             return None
         must = first and self.step == 0  # the episode's first push must exist (else: no demonstration)
         left = self.t_end - t
-        pushes = self._choose(cur, 2 if first else 1)
+        pushes = self._choose(cur, 2 if first else 1, d, left, first, allow_none=not must)
+        if pushes == []:  # foresight: any push would leave the shape worse off
+            return None
         if pushes is None and first:  # no two-push plan: start with the best correcting push
-            pushes = self._choose(cur, 1)
+            pushes = self._choose(cur, 1, d, left, first)
         if pushes is None:
             if must:
                 raise RuntimeError("push-shape demonstrator: no push plan reaches the target")
             return None
         v = self._fit_speed(pushes, left, first)
+        if v is None and len(pushes) > 1 and self.step < self.n_steps - 1:
+            # too long for this step, but a later step can finish it: the plan's first push now
+            v = self._fit_speed(pushes[:1], left, first)
         if v is None and first and len(pushes) > 1:  # too long: start with one correcting push
-            pushes = self._choose(cur, 1)
+            pushes = self._choose(cur, 1, d, left, first)
             v = None if pushes is None else self._fit_speed(pushes, left, first)
         if v is None and pushes is not None and self.multi_step:
             # too long for this step's time: push part of the way (at the fastest speed), the
             # next step carries on from where it leaves the shape
-            a_, m_, S_, dth_, o_ = pushes[0]
+            a_, m_, S_, dth_, o_ = pushes[0][:5]
             fixed = self._plan_time(pushes[:1], 1e9, not first)
             S_fit = _V_MAX * (left - fixed) - _PRE
             if S_fit >= 0.01:
-                pushes = [(a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_)]
+                pushes = [(a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(pushes[0][5:])]
                 v = self._fit_speed(pushes, left, first)
         if v is None:
             if must:
@@ -482,11 +707,12 @@ class _PushShapeDemo:
             return None
         self.v_pref = v
         push = pushes[0]  # a plan's later pushes are replanned from the state it leaves
-        segs, start = _push_segments(cur, push, v, lambda: 1.0)
+        segs, start = _segments(cur, push, v)
         self.n_pushes += 1
         self.step_pushes += 1
         self.choices.append(dict(step=self.step, face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
                                  turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes),
+                                 kind="nudge" if len(push) > 5 else "face",
                                  pose=[round(float(x), 4) for x in cur]))  # the shape's pose when planned
         return segs, start
 
@@ -954,7 +1180,9 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     t_end = cfg.motion_s if cfg.motion_s is not None else spec.covered_s - 0.1
     demo = _DEMOS[task](m, scene, rng, t_end)
     if n_steps > 1:
-        demo.multi_step = True
+        demo.multi_step, demo.n_steps = True, n_steps
+    if task == "push_shape":
+        demo.lookahead = int(cfg.push_lookahead)
     n_tools = len(scene.arms)
     tremors = [_Tremor(rng, cfg.tremor_mm, cfg.tremor_deg) for _ in range(n_tools)]
     tool_mocap = [m.body_mocapid[m.body(b).id] for b in tool_body_names(scene)]

@@ -47,6 +47,53 @@ def test_push_faces_of_square_and_L():
     assert sorted(round(np.degrees(f[0])) for f in faces) == [0, 90]
 
 
+def test_nudges_and_twists_of_a_square():
+    """The paddle-end pushes on a 90 mm square at the origin: a nudge straight along the
+    offset from the opposite edge's centre; twists only where the push turns the shape the
+    way the yaw error asks (torque sign), 20 / 35 mm off the centre, 4 / 8 / 12 mm long."""
+    boxes = ps.shape_boxes("square")
+    hull = dm._convex_hull(dm._box_corners2d(np.asarray(boxes, np.float64)))
+    nd = dm._nudges(hull, boxes, np.zeros(3), np.array([0.02, 0.003, 0.0]))
+    assert len(nd) == 1
+    alpha, _, S, _, _, kind, contact = nd[0]
+    assert kind == "nudge" and abs(alpha) < 1e-9 and abs(S - 0.02) < 1e-9
+    np.testing.assert_allclose(contact, (-0.045, 0.0), atol=1e-9)
+    # the shape turned by 90 deg: the same world offset is pushed from another edge
+    nd = dm._nudges(hull, boxes, np.array([0.0, 0.0, math.pi / 2]), np.array([0.02, 0.003, 0.0]))
+    assert len(nd) == 1 and abs(abs(nd[0][0]) - math.pi / 2) < 1e-9
+    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.001, 0.0, 0.0])) == []  # < 3 mm: nothing
+    tw = dm._twists(hull, boxes, np.zeros(3), np.array([0.0, 0.0, math.radians(10)]), 4)
+    assert len(tw) == 4 * 2 * 3
+    for alpha, _, S, _, _, _, (qx, qy) in tw:
+        u = (math.cos(alpha), math.sin(alpha))
+        assert qx * u[1] - qy * u[0] > 0 and S in (0.004, 0.008, 0.012)  # counter-clockwise torque
+        assert abs(abs(qx * u[1] - qy * u[0]) - 0.02) < 1e-9 or abs(abs(qx * u[1] - qy * u[0]) - 0.035) < 1e-9
+    assert dm._twists(hull, boxes, np.zeros(3), np.array([0.0, 0.0, math.radians(1)]), 4) == []
+    # the foresight's top-down IoU: the square moved by 1 cm overlaps (90 - 10) / (90 + 10)
+    P, inside = dm._footprint_points(boxes)
+    iou = dm._footprint_iou(P[inside], boxes, np.zeros(3), np.array([0.01, 0.0, 0.0]))
+    assert abs(iou - 0.8) < 0.02 and dm._footprint_iou(P[inside], boxes, np.zeros(3), np.array([0, 0, math.pi / 2])) > 0.99
+
+
+def test_push_foresight_leaves_the_world_untouched():
+    """Imagining a push plays it in a scratch copy: the real state is unchanged, and imagining
+    no push gives the error of the shape where it rests."""
+    sc = ps.make_scene(dm.scene_key(3), "train")
+    m = dm.demo_model("push_shape", sc)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    demo = dm._PushShapeDemo(m, sc, np.random.default_rng(0), 1.9)
+    before = (d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.time)
+    cur = demo.pose(d)
+    plans = dm._plan_pushes(cur, sc.meta["target"], demo.faces, demo.sym, demo.rng, 2)
+    e_push = demo._imagine(d, plans[0][1], 0.12)
+    e_none = demo._imagine(d, [], 0.12)
+    after = (d.qpos, d.qvel, d.mocap_pos, d.time)
+    for a, b in zip(before, after):
+        np.testing.assert_array_equal(a, b)
+    assert abs(e_none - demo._error(cur)) < 0.2 and e_push < e_none
+
+
 def test_demo_scene_has_no_arm_and_a_mocap_tool():
     sc = ps.make_scene(dm.scene_key(3), "train")
     m = mujoco.MjModel.from_xml_string(dm.demo_scene_xml(sc))
@@ -257,7 +304,7 @@ def test_scooping_demonstration_pours_beans_into_the_empty_bowl(seed, split):
 
 def test_multi_step_push_shape_episode():
     """steps=3: each 2-s window starts with the tool out of view and ends with it still; the
-    shape, left short of the target by the first step (IoU 0.45 with one step on this scene),
+    shape, left short of the target by the first step (IoU 0.35 with one step on this scene),
     reaches it in the second; the recording stops at that window's end."""
     state = {}
 
@@ -265,8 +312,8 @@ def test_multi_step_push_shape_episode():
         adr = m.jnt_qposadr[m.joint("shape_free").id]
         state["pose"] = np.asarray(ps.object_pose(d.qpos[adr:adr + 7]))
 
-    one = dm.run_demonstration("push_shape", 5, "train")
-    res = dm.run_demonstration("push_shape", 5, "train", cfg=dm.DemoConfig(steps=3), on_frame=on_frame)
+    one = dm.run_demonstration("push_shape", 14, "train")
+    res = dm.run_demonstration("push_shape", 14, "train", cfg=dm.DemoConfig(steps=3), on_frame=on_frame)
     assert not one.success and res.success, (one.metrics, res.metrics)
     w = int(round(task_spec("push_shape").clip_duration_s * res.fps))
     assert res.n_frames % w == 0 and res.n_frames // w == 2 == len({c["step"] for c in res.metrics["choices"]})
