@@ -130,7 +130,7 @@ def test_multi_step_push_collect_gives_one_clip_per_step(tmp_path):
     from dreamitate_jax.data.episode import open_episode
 
     out = tmp_path / "ms"
-    (r,) = col.collect("push_shape", "train", 1, out, seed=7, workers=1, fps=6, size=(96, 56), progress=False,
+    (r,) = col.collect("push_shape", "train", 1, out, seed=3, workers=1, fps=6, size=(96, 56), progress=False,
                        hand=False, steps=3)
     e = read_episode(r["path"])
     starts = e.meta.extra["clip_starts_s"]

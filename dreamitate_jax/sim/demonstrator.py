@@ -569,9 +569,8 @@ class _PushShapeDemo:
         return plans[int(self.rng.choice(len(plans), p=w / w.sum()))][1]
 
     def _choose_imagined(self, d, plans, costs, left, first, allow_none):
-        """The person's foresight. Candidates: the ``lookahead`` cheapest plans; variants of
-        their first push (a 1.6x sharper turn -- arcs under-turn some faces -- and the paddle
-        12 mm either side, a pivoting push); short pushes with the paddle's end (:func:`_nudges`,
+        """The person's foresight. Candidates: the ``lookahead`` cheapest plans; their first
+        push with a 1.6x sharper turn (arcs under-turn some faces); short pushes with the paddle's end (:func:`_nudges`,
         :func:`_twists`: the corrections a flat face cannot make on shapes with one or two
         stable faces); with ``allow_none``, pushing no more (``[]``). Each is played out in a
         copy of the world (:meth:`_imagine`), and one is drawn among those whose outcome is
@@ -581,8 +580,6 @@ class _PushShapeDemo:
             a, m_, S, dth, o = pushes[0]
             if abs(dth) > math.radians(3.0):
                 cands.append([(a, m_, S, 1.6 * dth, o)] + pushes[1:])
-            for do in (-0.012, 0.012):
-                cands.append([(a, m_, S, dth, o + do)] + pushes[1:])
         cur = self.pose(d)
         boxes = np.asarray(self.meta["boxes"])
         cands += [[nd] for nd in _nudges(self.hull, boxes, cur, self.meta["target"])
@@ -712,7 +709,7 @@ class _PushShapeDemo:
         self.step_pushes += 1
         self.choices.append(dict(step=self.step, face_deg=round(math.degrees(push[0]), 1), length_m=round(push[2], 4),
                                  turn_deg=round(math.degrees(push[3]), 1), planned_pushes=len(pushes),
-                                 kind="nudge" if len(push) > 5 else "face",
+                                 kind="nudge" if len(push) > 5 else "face", paddle_offset_m=round(push[4], 4),
                                  pose=[round(float(x), 4) for x in cur]))  # the shape's pose when planned
         return segs, start
 

@@ -304,7 +304,7 @@ def test_scooping_demonstration_pours_beans_into_the_empty_bowl(seed, split):
 
 def test_multi_step_push_shape_episode():
     """steps=3: each 2-s window starts with the tool out of view and ends with it still; the
-    shape, left short of the target by the first step (IoU 0.35 with one step on this scene),
+    shape, left short of the target by the first step (IoU 0.76 with one step on this scene),
     reaches it in the second; the recording stops at that window's end."""
     state = {}
 
@@ -312,8 +312,8 @@ def test_multi_step_push_shape_episode():
         adr = m.jnt_qposadr[m.joint("shape_free").id]
         state["pose"] = np.asarray(ps.object_pose(d.qpos[adr:adr + 7]))
 
-    one = dm.run_demonstration("push_shape", 14, "train")
-    res = dm.run_demonstration("push_shape", 14, "train", cfg=dm.DemoConfig(steps=3), on_frame=on_frame)
+    one = dm.run_demonstration("push_shape", 4, "train")
+    res = dm.run_demonstration("push_shape", 4, "train", cfg=dm.DemoConfig(steps=3), on_frame=on_frame)
     assert not one.success and res.success, (one.metrics, res.metrics)
     w = int(round(task_spec("push_shape").clip_duration_s * res.fps))
     assert res.n_frames % w == 0 and res.n_frames // w == 2 == len({c["step"] for c in res.metrics["choices"]})
