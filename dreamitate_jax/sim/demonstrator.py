@@ -420,6 +420,19 @@ def _first_material(boxes, q, n, reach: float = 0.045):
     return q - depth[int(np.argmax(hit))] * n if hit.any() else None
 
 
+def _hull_edges(hull, min_len: float = 1e-6):
+    """The edges of a counter-clockwise hull ``(H, 2)`` at least ``min_len`` long, as
+    ``(p0, unit direction e, length L, outward normal n, t0)`` with ``t0`` the parameter of the
+    origin's (the centroid's) foot on the edge's line, ``p0 + t0 e``."""
+    for k in range(len(hull)):
+        p0, p1 = hull[k], hull[(k + 1) % len(hull)]
+        L = float(np.linalg.norm(p1 - p0))
+        if L < min_len:
+            continue
+        e = (p1 - p0) / L
+        yield p0, e, L, np.array([e[1], -e[0]]), float(-p0 @ e)
+
+
 def _nudges(hull, boxes, cur, tgt) -> list:
     """Short corrective pushes with the paddle's end (its 20 mm side, so any hull edge will do,
     not only the faces a flat paddle can push stably): for every hull edge that the centroid
@@ -429,15 +442,7 @@ def _nudges(hull, boxes, cur, tgt) -> list:
     dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
     c, s_ = math.cos(cur[2]), math.sin(cur[2])
     out = []
-    for k in range(len(hull)):
-        p0, p1 = hull[k], hull[(k + 1) % len(hull)]
-        e = p1 - p0
-        L = float(np.linalg.norm(e))
-        if L < 1e-6:
-            continue
-        e = e / L
-        n = np.array([e[1], -e[0]])  # outward
-        t = float(-p0 @ e)
+    for p0, e, L, n, t in _hull_edges(hull):
         if not _FACE_SLACK <= t <= L - _FACE_SLACK:
             continue
         contact = _first_material(boxes, p0 + t * e, n)  # on the centroid's line
@@ -462,15 +467,7 @@ def _twists(hull, boxes, cur, tgt, sym: int) -> list:
     if abs(dth) < math.radians(2.0):
         return []
     out = []
-    for k in range(len(hull)):
-        p0, p1 = hull[k], hull[(k + 1) % len(hull)]
-        e = p1 - p0
-        L = float(np.linalg.norm(e))
-        if L < 0.02:
-            continue
-        e = e / L
-        n = np.array([e[1], -e[0]])
-        t0 = float(-p0 @ e)
+    for p0, e, L, n, t0 in _hull_edges(hull, 0.02):
         alpha = math.atan2(-n[1], -n[0])
         u = -n
         for off in (-0.035, -0.02, 0.02, 0.035):
@@ -532,8 +529,7 @@ class _PushShapeDemo:
         self.v_pref = rng.uniform(0.09, 0.15)
         self.n_pushes = 0
         self.step, self.step_pushes = 0, 0
-        self.multi_step = False  # set by the runner for multi-step episodes ...
-        self.n_steps = 1  # ... of this many steps
+        self.n_steps = 1  # demonstration steps of the episode (set by the runner)
         self.choices = []
         self.lookahead = 0  # plans played out before each push (set by the runner; 0: none)
         self._d_sim = mujoco.MjData(m)
@@ -689,7 +685,7 @@ class _PushShapeDemo:
         if v is None and first and len(pushes) > 1:  # too long: start with one correcting push
             pushes = self._choose(cur, 1, d, left, first)
             v = None if pushes is None else self._fit_speed(pushes, left, first)
-        if v is None and pushes is not None and self.multi_step:
+        if v is None and pushes is not None and self.n_steps > 1:
             # too long for this step's time: push part of the way (at the fastest speed), the
             # next step carries on from where it leaves the shape
             a_, m_, S_, dth_, o_ = pushes[0][:5]
@@ -1177,7 +1173,7 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     t_end = cfg.motion_s if cfg.motion_s is not None else spec.covered_s - 0.1
     demo = _DEMOS[task](m, scene, rng, t_end)
     if n_steps > 1:
-        demo.multi_step, demo.n_steps = True, n_steps
+        demo.n_steps = n_steps
     if task == "push_shape":
         demo.lookahead = int(cfg.push_lookahead)
     n_tools = len(scene.arms)
