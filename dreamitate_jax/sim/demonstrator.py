@@ -433,28 +433,76 @@ def _hull_edges(hull, min_len: float = 1e-6):
         yield p0, e, L, np.array([e[1], -e[0]]), float(-p0 @ e)
 
 
-def _nudges(hull, boxes, cur, tgt) -> list:
-    """Short corrective pushes with the paddle's end (its 20 mm side, so any hull edge will do,
-    not only the faces a flat paddle can push stably): for every hull edge that the centroid
-    projects onto and whose push direction is within 35 deg of the remaining offset, the push
-    through the centroid along that direction by the offset's projection (3 mm .. 4 cm).
-    Returned as push tuples ``(alpha, 0, S, 0, 0, "nudge", (cx, cy))`` (object frame contact)."""
-    dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
-    c, s_ = math.cos(cur[2]), math.sin(cur[2])
+_NUDGE_FLAT = math.radians(15.0)  # a hull corner this blunt counts as flat for the paddle's end
+
+
+def _turn(e0, e1) -> float:
+    """The angle (rad) between consecutive unit edge directions ``e0``, ``e1``."""
+    return math.acos(max(-1.0, min(1.0, float(e0 @ e1))))
+
+
+def _nudge_contacts(hull, boxes) -> list:
+    """The hull edges the paddle's end can push through the centroid: those the centroid
+    projects onto (up to an end where the hull turns by less than ``_NUDGE_FLAT``: the 20 mm
+    end pushes a nearly flat side there; at a sharper corner ``_FACE_SLACK`` inside, as for a
+    face), as ``(alpha, contact (2,))`` in the object frame (``alpha``: the push direction)."""
+    edges = list(_hull_edges(hull))
     out = []
-    for p0, e, L, n, t in _hull_edges(hull):
-        if not _FACE_SLACK <= t <= L - _FACE_SLACK:
+    for k, (p0, e, L, n, t) in enumerate(edges):
+        lo = 0.0 if _turn(edges[k - 1][1], e) < _NUDGE_FLAT else _FACE_SLACK
+        hi = L if _turn(e, edges[(k + 1) % len(edges)][1]) < _NUDGE_FLAT else L - _FACE_SLACK
+        if not lo <= t <= hi:
             continue
         contact = _first_material(boxes, p0 + t * e, n)  # on the centroid's line
-        if contact is None:
-            continue
-        alpha = math.atan2(-n[1], -n[0])
-        u = np.array([c * math.cos(alpha) - s_ * math.sin(alpha), s_ * math.cos(alpha) + c * math.sin(alpha)])
-        S = float(dp @ u)
-        if not 0.003 <= S <= _NUDGE_MAX or abs(float(dp[0] * u[1] - dp[1] * u[0])) > S * math.tan(math.radians(35)):
-            continue
-        out.append((alpha, 0.0, S, 0.0, 0.0, "nudge", (float(contact[0]), float(contact[1]))))
+        if contact is not None:
+            out.append((math.atan2(-n[1], -n[0]), (float(contact[0]), float(contact[1]))))
     return out
+
+
+def _nudges(hull, boxes, cur, tgt) -> list:
+    """Short corrective pushes with the paddle's end (its 20 mm side, so any hull edge will do,
+    not only the faces a flat paddle can push stably), through the centroid
+    (:func:`_nudge_contacts`): along each such direction within 35 deg of the remaining offset,
+    by the offset's projection (from 3 mm; at most ``_NUDGE_MAX``) and by half of it. Returned as push tuples
+    ``(alpha, 0, S, 0, 0, "nudge", (cx, cy))`` (object frame contact)."""
+    dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
+    out = []
+    for alpha, contact in _nudge_contacts(hull, boxes):
+        a = cur[2] + alpha
+        u = np.array([math.cos(a), math.sin(a)])
+        S = float(dp @ u)
+        if S < 0.003 or abs(float(dp[0] * u[1] - dp[1] * u[0])) > S * math.tan(math.radians(35)):
+            continue
+        S = min(S, _NUDGE_MAX)
+        # and half of it: the end meets a slanted side of some shapes (Z's diagonal), whose push
+        # drifts sideways and turns the shape; a shorter one can still help
+        out += [(alpha, 0.0, S_, 0.0, 0.0, "nudge", contact) for S_ in (S, 0.5 * S) if S_ >= 0.003]
+    return out
+
+
+def _nudge_pairs(hull, boxes, cur, tgt, k: int = 6) -> list:
+    """Two nudges whose sum is the remaining offset, for an offset no single nudge direction
+    points along: each pair of directions 40-140 deg apart (:func:`_nudge_contacts`) that
+    spans it with both lengths in 3 mm .. ``_NUDGE_MAX``; the ``k`` shortest pairs, as
+    two-push plans of :func:`_nudges` tuples."""
+    dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
+    nc = _nudge_contacts(hull, boxes)
+    pairs = []
+    for i in range(len(nc)):
+        for j in range(len(nc)):
+            if i == j:
+                continue
+            a1, a2 = cur[2] + nc[i][0], cur[2] + nc[j][0]
+            sep = abs((a2 - a1 + math.pi) % (2 * math.pi) - math.pi)
+            if not math.radians(40) <= sep <= math.radians(140):
+                continue
+            U = np.array([[math.cos(a1), math.cos(a2)], [math.sin(a1), math.sin(a2)]])
+            s1, s2 = np.linalg.solve(U, dp)
+            if 0.003 <= s1 <= _NUDGE_MAX and 0.003 <= s2 <= _NUDGE_MAX:
+                pairs.append((s1 + s2, [(nc[i][0], 0.0, float(s1), 0.0, 0.0, "nudge", nc[i][1]),
+                                        (nc[j][0], 0.0, float(s2), 0.0, 0.0, "nudge", nc[j][1])]))
+    pairs.sort(key=lambda p: p[0])
+    return [p[1] for p in pairs[:k]]
 
 
 def _twists(hull, boxes, cur, tgt, sym: int) -> list:
@@ -580,28 +628,41 @@ class _PushShapeDemo:
         boxes = np.asarray(self.meta["boxes"])
         cands += [[nd] for nd in _nudges(self.hull, boxes, cur, self.meta["target"])
                   + _twists(self.hull, boxes, cur, self.meta["target"], self.sym)]
-        outcome = []
+        cands += _nudge_pairs(self.hull, boxes, cur, self.meta["target"])
+        outcome, kept = [], []
         for pushes in cands:
             v = self._fit_speed(pushes, left, first) if left is not None else self.v_pref
             if v is None and len(pushes) > 1:
                 v = self._fit_speed(pushes[:1], left, first)
-            outcome.append(self._imagine(d, pushes, _V_MAX if v is None else v))
+            if v is None:  # as the runner will: the part that fits the time left, or nothing
+                part = self._part_push(pushes[0], left, first) if self.n_steps > 1 else None
+                if part is None:
+                    continue
+                pushes, v = [part], self._fit_speed([part], left, first)
+            kept.append(pushes)
+            outcome.append(self._imagine(d, pushes, v))
+        cands = kept
         if allow_none:  # [] = push no more
             cands.append([])
             outcome.append(self._error(self.pose(d)))
+        if not cands:  # nothing fits the time left
+            return None
         outcome = np.array(outcome)
         w = np.exp(-(outcome - outcome.min()) / _IMAGINE_TEMP)
         return cands[int(self.rng.choice(len(cands), p=w / w.sum()))]
 
     def _error(self, pose) -> float:
         """How far ``pose (3,)`` is from success, in the task's terms: (1 - IoU) / 0.05 + yaw
-        error / 10 deg, + 1 per deg of yaw error beyond 8 deg; the IoU of the footprints seen
-        from above (:func:`_footprint_iou`; the task's camera-1 IoU costs ~0.2 s a call)."""
+        error / 10 deg, + 1 per deg of yaw error beyond 8 deg, + 1 per 2 cm of distance (which
+        ranks outcomes that do not overlap the target at all, where the IoU is flat); the IoU of
+        the footprints seen from above (:func:`_footprint_iou`; the task's camera-1 IoU costs
+        ~0.2 s a call)."""
         tgt = np.asarray(self.meta["target"], float)
         period = 2 * math.pi / self.sym
         rot = math.degrees(abs((pose[2] - tgt[2] + period / 2) % period - period / 2))
         iou = _footprint_iou(self._pts, np.asarray(self.meta["boxes"]), pose, tgt)
-        return (1.0 - iou) / 0.05 + rot / 10.0 + max(0.0, rot - 8.0)
+        dist = float(np.hypot(*(np.asarray(pose[:2], float) - tgt[:2])))
+        return (1.0 - iou) / 0.05 + rot / 10.0 + max(0.0, rot - 8.0) + dist / 0.02
 
     def _imagine(self, d, pushes, v) -> float:
         """Play ``pushes`` out from state ``d`` in a scratch copy of the world (the hand out of
@@ -622,7 +683,7 @@ class _PushShapeDemo:
         tgt = np.asarray(self.meta["target"], float)
         cur = self.pose(ds)
         for j, push in enumerate(pushes):
-            if j > 0:  # replanned from the imagined state, as the runner will
+            if j > 0 and len(push) <= 5:  # a face push: replanned from the imagined state, as the runner will
                 nxt = _plan_pushes(cur, tgt, self.faces, self.sym, self.rng, 1)
                 if not nxt:
                     break
@@ -658,6 +719,15 @@ class _PushShapeDemo:
             return None
         return length / (left - fixed)
 
+    def _part_push(self, push, left, first):
+        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
+        turn scaled with its length), or None if less than 1 cm would."""
+        a_, m_, S_, dth_, o_ = push[:5]
+        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
+        if S_fit < 0.01:
+            return None
+        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
+
     def plan(self, d, t, first: bool):
         """Segments of the next push from the current state (None: done)."""
         cur = self.pose(d)
@@ -688,11 +758,9 @@ class _PushShapeDemo:
         if v is None and pushes is not None and self.n_steps > 1:
             # too long for this step's time: push part of the way (at the fastest speed), the
             # next step carries on from where it leaves the shape
-            a_, m_, S_, dth_, o_ = pushes[0][:5]
-            fixed = self._plan_time(pushes[:1], 1e9, not first)
-            S_fit = _V_MAX * (left - fixed) - _PRE
-            if S_fit >= 0.01:
-                pushes = [(a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(pushes[0][5:])]
+            part = self._part_push(pushes[0], left, first)
+            if part is not None:
+                pushes = [part]
                 v = self._fit_speed(pushes, left, first)
         if v is None:
             if must:
@@ -813,6 +881,15 @@ class _SweepDemo:
                 cost = s[-1] + 0.03 * max(0.0, -cl_brush) + (0.0 if W is None else 0.03)
                 out.append((cost, i, side, pts, s))
         return out
+
+    def _part_push(self, push, left, first):
+        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
+        turn scaled with its length), or None if less than 1 cm would."""
+        a_, m_, S_, dth_, o_ = push[:5]
+        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
+        if S_fit < 0.01:
+            return None
+        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
 
     def plan(self, d, t, first: bool):
         """One stroke: a chosen particle along a chosen route (straight, or round a distractor
@@ -938,6 +1015,15 @@ class _RotationDemo:
         w, x, y, z = q[3:]
         return np.array([q[0], q[1], math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
 
+    def _part_push(self, push, left, first):
+        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
+        turn scaled with its length), or None if less than 1 cm would."""
+        a_, m_, S_, dth_, o_ = push[:5]
+        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
+        if S_fit < 0.01:
+            return None
+        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
+
     def plan(self, d, t, first: bool):
         if not first:
             return None
@@ -1057,6 +1143,15 @@ class _ScoopDemo:
 
     def particles(self, d):
         return np.array([d.qpos[a:a + 3] for a in self.qadr])
+
+    def _part_push(self, push, left, first):
+        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
+        turn scaled with its length), or None if less than 1 cm would."""
+        a_, m_, S_, dth_, o_ = push[:5]
+        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
+        if S_fit < 0.01:
+            return None
+        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
 
     def plan(self, d, t, first: bool):
         from dreamitate_jax.sim.tasks import scooping as so

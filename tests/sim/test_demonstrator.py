@@ -54,14 +54,22 @@ def test_nudges_and_twists_of_a_square():
     boxes = ps.shape_boxes("square")
     hull = dm._convex_hull(dm._box_corners2d(np.asarray(boxes, np.float64)))
     nd = dm._nudges(hull, boxes, np.zeros(3), np.array([0.02, 0.003, 0.0]))
-    assert len(nd) == 1
+    assert [n[2] for n in nd] == pytest.approx([0.02, 0.01])  # the offset's projection and half of it
     alpha, _, S, _, _, kind, contact = nd[0]
-    assert kind == "nudge" and abs(alpha) < 1e-9 and abs(S - 0.02) < 1e-9
+    assert kind == "nudge" and abs(alpha) < 1e-9
     np.testing.assert_allclose(contact, (-0.045, 0.0), atol=1e-9)
     # the shape turned by 90 deg: the same world offset is pushed from another edge
     nd = dm._nudges(hull, boxes, np.array([0.0, 0.0, math.pi / 2]), np.array([0.02, 0.003, 0.0]))
-    assert len(nd) == 1 and abs(abs(nd[0][0]) - math.pi / 2) < 1e-9
+    assert len(nd) == 2 and abs(abs(nd[0][0]) - math.pi / 2) < 1e-9
     assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.001, 0.0, 0.0])) == []  # < 3 mm: nothing
+    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.1, 0.0, 0.0]))[0][2] == dm._NUDGE_MAX  # far: 4 cm of it
+    # a diagonal offset no edge points along: two nudges, along +x and +y, 20 mm each
+    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.02, 0.02, 0.0])) == []
+    pairs = dm._nudge_pairs(hull, boxes, np.zeros(3), np.array([0.02, 0.02, 0.0]))
+    assert len(pairs) == 2  # either order
+    for pr in pairs:
+        dirs = sorted(round(math.degrees(p[0])) for p in pr)
+        assert dirs == [0, 90] and all(abs(p[2] - 0.02) < 1e-9 for p in pr)
     tw = dm._twists(hull, boxes, np.zeros(3), np.array([0.0, 0.0, math.radians(10)]), 4)
     assert len(tw) == 4 * 2 * 3
     for alpha, _, S, _, _, _, (qx, qy) in tw:
@@ -73,6 +81,21 @@ def test_nudges_and_twists_of_a_square():
     P, inside = dm._footprint_points(boxes)
     iou = dm._footprint_iou(P[inside], boxes, np.zeros(3), np.array([0.01, 0.0, 0.0]))
     assert abs(iou - 0.8) < 0.02 and dm._footprint_iou(P[inside], boxes, np.zeros(3), np.array([0, 0, math.pi / 2])) > 0.99
+
+
+@pytest.mark.parametrize("bend_deg, pushable", [(6.0, True), (40.0, False)])
+def test_nudge_at_a_blunt_hull_corner(bend_deg, pushable):
+    """The centroid's foot at the very end of a hull edge: the paddle's 20 mm end pushes there
+    where the hull is nearly flat (it bends on by less than 15 deg), not at a sharp corner. The
+    hull of a 90 mm square whose bottom side is flat up to x = 0 (right below the centroid) and
+    rises by ``bend_deg`` from there."""
+    boxes = ps.shape_boxes("square")
+    k = 0.045 * math.tan(math.radians(bend_deg))
+    hull = np.array([[-0.045, -0.045], [0.0, -0.045], [0.045, -0.045 + k], [0.045, 0.045], [-0.045, 0.045]])
+    up = [q for a, q in dm._nudge_contacts(hull, boxes) if abs(math.degrees(a) - 90) < 0.5]
+    assert bool(up) == pushable
+    if pushable:
+        np.testing.assert_allclose(up[0], (0.0, -0.045), atol=1e-9)
 
 
 def test_push_foresight_leaves_the_world_untouched():
