@@ -1,6 +1,7 @@
 """Collection throughput: episodes per minute of `dreamitate collect`.
 
     MUJOCO_GL=osmesa python benchmarks/collect_throughput.py --task sweeping --n 4 [--size 1280x720] [--workers W]
+    MUJOCO_GL=osmesa python benchmarks/collect_throughput.py --task push_shape --n 8 --size 384x224 --fps 6 --steps 3
     MUJOCO_GL=egl    python benchmarks/collect_throughput.py ...      # on the GPU machine
 
 Collects ``n`` fresh episodes into a temporary folder (deleted afterwards) and prints
@@ -25,6 +26,8 @@ def main(argv=None):
     p.add_argument("--size", default="1280x720")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--steps", type=int, default=1, help="push-shape: pushes (2-s steps) per episode")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     from dreamitate_jax.collect import collect, parse_size
@@ -33,12 +36,13 @@ def main(argv=None):
     out = tempfile.mkdtemp(prefix="collect_bench_")
     try:
         t0 = time.time()
-        res = collect(a.task, "train", a.n, out, seed=a.seed, workers=a.workers, size=size, progress=False)
+        res = collect(a.task, "train", a.n, out, seed=a.seed, workers=a.workers, size=size, progress=False,
+                      fps=a.fps, steps=a.steps)
         wall = time.time() - t0
         mb = sum(f.stat().st_size for f in __import__("pathlib").Path(out).rglob("*") if f.is_file()) / 1e6
     finally:
         shutil.rmtree(out, ignore_errors=True)
-    row = dict(task=a.task, n=a.n, size=a.size, workers=a.workers or os.cpu_count(), cores=os.cpu_count(),
+    row = dict(task=a.task, n=a.n, size=a.size, fps=a.fps, steps=a.steps, workers=a.workers or os.cpu_count(), cores=os.cpu_count(),
                backend=os.environ["MUJOCO_GL"], host=platform.node(), wall_s=round(wall, 1),
                episodes_per_min=round(a.n / wall * 60, 2),
                mean_episode_s_per_worker=round(sum(r["seconds"] for r in res) / a.n, 1),
