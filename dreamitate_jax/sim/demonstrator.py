@@ -882,15 +882,6 @@ class _SweepDemo:
                 out.append((cost, i, side, pts, s))
         return out
 
-    def _part_push(self, push, left, first):
-        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
-        turn scaled with its length), or None if less than 1 cm would."""
-        a_, m_, S_, dth_, o_ = push[:5]
-        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
-        if S_fit < 0.01:
-            return None
-        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
-
     def plan(self, d, t, first: bool):
         """One stroke: a chosen particle along a chosen route (straight, or round a distractor
         on either side), the brush face steered towards the route ahead of the particle."""
@@ -1015,15 +1006,6 @@ class _RotationDemo:
         w, x, y, z = q[3:]
         return np.array([q[0], q[1], math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
 
-    def _part_push(self, push, left, first):
-        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
-        turn scaled with its length), or None if less than 1 cm would."""
-        a_, m_, S_, dth_, o_ = push[:5]
-        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
-        if S_fit < 0.01:
-            return None
-        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
-
     def plan(self, d, t, first: bool):
         if not first:
             return None
@@ -1143,15 +1125,6 @@ class _ScoopDemo:
 
     def particles(self, d):
         return np.array([d.qpos[a:a + 3] for a in self.qadr])
-
-    def _part_push(self, push, left, first):
-        """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
-        turn scaled with its length), or None if less than 1 cm would."""
-        a_, m_, S_, dth_, o_ = push[:5]
-        S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
-        if S_fit < 0.01:
-            return None
-        return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
 
     def plan(self, d, t, first: bool):
         from dreamitate_jax.sim.tasks import scooping as so
