@@ -117,6 +117,30 @@ def test_push_foresight_leaves_the_world_untouched():
     assert abs(e_none - demo._error(cur)) < 0.2 and e_push < e_none
 
 
+def test_push_foresight_only_chooses_what_fits_the_time_left():
+    """Foresight plays a candidate as the runner will execute it: with too little of the step
+    left for any push (a later push needs 0.6 s of transfer and approach) it chooses to stop;
+    with 0.9 s left it chooses a push whose first part the runner can fit (``_part_push``
+    shortens a long one to the time left, at the fastest speed)."""
+    sc = ps.make_scene(dm.scene_key(3), "train")
+    m = dm.demo_model("push_shape", sc)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    demo = dm._PushShapeDemo(m, sc, np.random.default_rng(0), 1.9)
+    demo.lookahead, demo.n_steps, demo.step = 4, 3, 1
+    cur = demo.pose(d)
+    plans = dm._plan_pushes(cur, sc.meta["target"], demo.faces, demo.sym, demo.rng, 1)
+    costs = np.array([p[0] for p in plans])
+    assert demo._choose_imagined(d, plans, costs, 0.3, False, True) == []
+    assert demo._choose_imagined(d, plans, costs, 0.3, False, False) is None
+    long_push = max(plans, key=lambda p: p[1][0][2])[1][0]  # 90 mm on this scene: too long for 0.9 s
+    assert demo._fit_speed([long_push], 0.9, False) is None
+    part = demo._part_push(long_push, 0.9, False)
+    assert part[2] < long_push[2] and demo._fit_speed([part], 0.9, False) is not None
+    got = demo._choose_imagined(d, plans, costs, 0.9, False, True)
+    assert got != [] and demo._fit_speed(got[:1], 0.9, False) is not None
+
+
 def test_demo_scene_has_no_arm_and_a_mocap_tool():
     sc = ps.make_scene(dm.scene_key(3), "train")
     m = mujoco.MjModel.from_xml_string(dm.demo_scene_xml(sc))
