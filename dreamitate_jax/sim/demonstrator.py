@@ -459,15 +459,15 @@ def _nudge_contacts(hull, boxes) -> list:
     return out
 
 
-def _nudges(hull, boxes, cur, tgt) -> list:
+def _nudges(contacts, cur, tgt) -> list:
     """Short corrective pushes with the paddle's end (its 20 mm side, so any hull edge will do,
-    not only the faces a flat paddle can push stably), through the centroid
-    (:func:`_nudge_contacts`): along each such direction within 35 deg of the remaining offset,
+    not only the faces a flat paddle can push stably), through the centroid from ``contacts``
+    (:func:`_nudge_contacts` of the shape): along each such direction within 35 deg of the remaining offset,
     by the offset's projection (from 3 mm; at most ``_NUDGE_MAX``) and by half of it. Returned as push tuples
     ``(alpha, 0, S, 0, 0, "nudge", (cx, cy))`` (object frame contact)."""
     dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
     out = []
-    for alpha, contact in _nudge_contacts(hull, boxes):
+    for alpha, contact in contacts:
         a = cur[2] + alpha
         u = np.array([math.cos(a), math.sin(a)])
         S = float(dp @ u)
@@ -480,13 +480,13 @@ def _nudges(hull, boxes, cur, tgt) -> list:
     return out
 
 
-def _nudge_pairs(hull, boxes, cur, tgt, k: int = 6) -> list:
+def _nudge_pairs(contacts, cur, tgt, k: int = 6) -> list:
     """Two nudges whose sum is the remaining offset, for an offset no single nudge direction
-    points along: each pair of directions 40-140 deg apart (:func:`_nudge_contacts`) that
+    points along: each pair of directions 40-140 deg apart in ``contacts`` (:func:`_nudge_contacts`) that
     spans it with both lengths in 3 mm .. ``_NUDGE_MAX``; the ``k`` shortest pairs, as
     two-push plans of :func:`_nudges` tuples."""
     dp = np.asarray(tgt[:2], float) - np.asarray(cur[:2], float)
-    nc = _nudge_contacts(hull, boxes)
+    nc = contacts
     pairs = []
     for i in range(len(nc)):
         for j in range(len(nc)):
@@ -573,6 +573,7 @@ class _PushShapeDemo:
         P, inside = _footprint_points(np.asarray(self.meta["boxes"]))
         self._pts = P[inside]
         self.hull = _convex_hull(_box_corners2d(np.asarray(self.meta["boxes"], np.float64)))
+        self._contacts = _nudge_contacts(self.hull, np.asarray(self.meta["boxes"]))  # the shape's nudge sides
         self.sym = int(self.meta["symmetry"])
         self.v_pref = rng.uniform(0.09, 0.15)
         self.n_pushes = 0
@@ -626,21 +627,17 @@ class _PushShapeDemo:
                 cands.append([(a, m_, S, 1.6 * dth, o)] + pushes[1:])
         cur = self.pose(d)
         boxes = np.asarray(self.meta["boxes"])
-        cands += [[nd] for nd in _nudges(self.hull, boxes, cur, self.meta["target"])
+        cands += [[nd] for nd in _nudges(self._contacts, cur, self.meta["target"])
                   + _twists(self.hull, boxes, cur, self.meta["target"], self.sym)]
-        cands += _nudge_pairs(self.hull, boxes, cur, self.meta["target"])
+        cands += _nudge_pairs(self._contacts, cur, self.meta["target"])
         outcome, kept = [], []
         for pushes in cands:
-            v = self._fit_speed(pushes, left, first) if left is not None else self.v_pref
-            if v is None and len(pushes) > 1:
-                v = self._fit_speed(pushes[:1], left, first)
-            if v is None:  # as the runner will: the part that fits the time left, or nothing
-                part = self._part_push(pushes[0], left, first) if self.n_steps > 1 else None
-                if part is None:
-                    continue
-                pushes, v = [part], self._fit_speed([part], left, first)
-            kept.append(pushes)
-            outcome.append(self._imagine(d, pushes, v))
+            # played as the runner will execute it in the time left (or not at all)
+            fit = (pushes, self.v_pref) if left is None else self._fit_plan(pushes, left, first)
+            if fit is None:
+                continue
+            kept.append(fit[0])
+            outcome.append(self._imagine(d, *fit))
         cands = kept
         if allow_none:  # [] = push no more
             cands.append([])
@@ -723,10 +720,25 @@ class _PushShapeDemo:
         """The first part of ``push`` that fits the time ``left`` at the fastest speed (its
         turn scaled with its length), or None if less than 1 cm would."""
         a_, m_, S_, dth_, o_ = push[:5]
+        # (0.999: the part's speed, fitted back by _fit_speed, stays within _V_MAX after rounding)
         S_fit = 0.999 * _V_MAX * (left - self._plan_time([push], 1e9, not first)) - _PRE
         if S_fit < 0.01:
             return None
         return (a_, m_, min(S_fit, S_), dth_ * min(S_fit, S_) / S_, o_) + tuple(push[5:])
+
+    def _fit_plan(self, pushes, left, first, part: bool = True):
+        """``(pushes, v)`` as the runner executes a plan in the time ``left``: whole at the
+        speed that fits; else its first push alone, when a later step can finish the plan;
+        else (``part``, multi-step episodes) the part of its first push that fits
+        (:meth:`_part_push`). None if nothing fits."""
+        v = self._fit_speed(pushes, left, first)
+        if v is None and len(pushes) > 1 and self.step < self.n_steps - 1:
+            v = self._fit_speed(pushes[:1], left, first)
+        if v is None and part and self.n_steps > 1:
+            p = self._part_push(pushes[0], left, first)
+            if p is not None:
+                pushes, v = [p], self._fit_speed([p], left, first)
+        return None if v is None else (pushes, v)
 
     def plan(self, d, t, first: bool):
         """Segments of the next push from the current state (None: done)."""
@@ -748,24 +760,19 @@ class _PushShapeDemo:
             if must:
                 raise RuntimeError("push-shape demonstrator: no push plan reaches the target")
             return None
-        v = self._fit_speed(pushes, left, first)
-        if v is None and len(pushes) > 1 and self.step < self.n_steps - 1:
-            # too long for this step, but a later step can finish it: the plan's first push now
-            v = self._fit_speed(pushes[:1], left, first)
-        if v is None and first and len(pushes) > 1:  # too long: start with one correcting push
+        # too long for this step: the plan's first push when a later step can finish it
+        fit = self._fit_plan(pushes, left, first, part=False)
+        if fit is None and first and len(pushes) > 1:  # else start with one correcting push
             pushes = self._choose(cur, 1, d, left, first)
-            v = None if pushes is None else self._fit_speed(pushes, left, first)
-        if v is None and pushes is not None and self.n_steps > 1:
-            # too long for this step's time: push part of the way (at the fastest speed), the
-            # next step carries on from where it leaves the shape
-            part = self._part_push(pushes[0], left, first)
-            if part is not None:
-                pushes = [part]
-                v = self._fit_speed(pushes, left, first)
-        if v is None:
+        if fit is None and pushes is not None:
+            # else push part of the way (at the fastest speed); the next step carries on from
+            # where it leaves the shape
+            fit = self._fit_plan(pushes, left, first)
+        if fit is None:
             if must:
                 raise RuntimeError("push-shape demonstrator: the plan cannot finish inside the clip")
             return None
+        pushes, v = fit
         self.v_pref = v
         push = pushes[0]  # a plan's later pushes are replanned from the state it leaves
         segs, start = _segments(cur, push, v)

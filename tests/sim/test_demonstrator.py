@@ -53,19 +53,19 @@ def test_nudges_and_twists_of_a_square():
     way the yaw error asks (torque sign), 20 / 35 mm off the centre, 4 / 8 / 12 mm long."""
     boxes = ps.shape_boxes("square")
     hull = dm._convex_hull(dm._box_corners2d(np.asarray(boxes, np.float64)))
-    nd = dm._nudges(hull, boxes, np.zeros(3), np.array([0.02, 0.003, 0.0]))
+    nd = dm._nudges(dm._nudge_contacts(hull, boxes), np.zeros(3), np.array([0.02, 0.003, 0.0]))
     assert [n[2] for n in nd] == pytest.approx([0.02, 0.01])  # the offset's projection and half of it
     alpha, _, S, _, _, kind, contact = nd[0]
     assert kind == "nudge" and abs(alpha) < 1e-9
     np.testing.assert_allclose(contact, (-0.045, 0.0), atol=1e-9)
     # the shape turned by 90 deg: the same world offset is pushed from another edge
-    nd = dm._nudges(hull, boxes, np.array([0.0, 0.0, math.pi / 2]), np.array([0.02, 0.003, 0.0]))
+    nd = dm._nudges(dm._nudge_contacts(hull, boxes), np.array([0.0, 0.0, math.pi / 2]), np.array([0.02, 0.003, 0.0]))
     assert len(nd) == 2 and abs(abs(nd[0][0]) - math.pi / 2) < 1e-9
-    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.001, 0.0, 0.0])) == []  # < 3 mm: nothing
-    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.1, 0.0, 0.0]))[0][2] == dm._NUDGE_MAX  # far: 4 cm of it
+    assert dm._nudges(dm._nudge_contacts(hull, boxes), np.zeros(3), np.array([0.001, 0.0, 0.0])) == []  # < 3 mm: nothing
+    assert dm._nudges(dm._nudge_contacts(hull, boxes), np.zeros(3), np.array([0.1, 0.0, 0.0]))[0][2] == dm._NUDGE_MAX  # far: 4 cm of it
     # a diagonal offset no edge points along: two nudges, along +x and +y, 20 mm each
-    assert dm._nudges(hull, boxes, np.zeros(3), np.array([0.02, 0.02, 0.0])) == []
-    pairs = dm._nudge_pairs(hull, boxes, np.zeros(3), np.array([0.02, 0.02, 0.0]))
+    assert dm._nudges(dm._nudge_contacts(hull, boxes), np.zeros(3), np.array([0.02, 0.02, 0.0])) == []
+    pairs = dm._nudge_pairs(dm._nudge_contacts(hull, boxes), np.zeros(3), np.array([0.02, 0.02, 0.0]))
     assert len(pairs) == 2  # either order
     for pr in pairs:
         dirs = sorted(round(math.degrees(p[0])) for p in pr)
