@@ -9,7 +9,7 @@ shape's end pose is scored with the task metric.  The demonstration's own score 
 beside it: the gap is what executing a 6-fps tool trajectory with a robot, in the evaluation's
 physics, loses.
 
-    python experiments/replay_demonstrations.py [--n 32] [--split test] [--seed 0] [--hz 6] [--out out/replay.json]
+    python experiments/replay_demonstrations.py [--n 32] [--split test] [--seed 0] [--hz 6] [--interp cubic|linear] [--no-velocity-ff] [--out out/replay.json]
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def replay(scene_seed: int, split: str, hz: float = 6.0) -> dict:
+def replay(scene_seed: int, split: str, hz: float = 6.0, interp: str = "cubic", velocity_ff: bool = True) -> dict:
     import jax.numpy as jnp
 
     from dreamitate_jax.camera import StereoRig
@@ -39,7 +39,8 @@ def replay(scene_seed: int, split: str, hz: float = 6.0) -> dict:
     m = sc.compile()
     h = ex.arm_handles(m, sc)
     adr = m.jnt_qposadr[m.joint("shape_free").id]
-    q, sols = ex.execute_c(m, ex.initial_data(m, h), h, T[None], ex.ExecConfig(waypoint_hz=hz))
+    q, sols = ex.execute_c(m, ex.initial_data(m, h), h, T[None],
+                            ex.ExecConfig(waypoint_hz=hz, interp=interp, velocity_ff=velocity_ff))
     pose = ps.object_pose(jnp.asarray(q[-1][adr:adr + 7], jnp.float32))
     met = ps.metric(sc.meta["boxes"], pose, jnp.asarray(sc.meta["target"]), sc.meta["symmetry"],
                     StereoRig.paper_default())
@@ -60,20 +61,22 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hz", type=float, default=6.0,
                    help="tool poses per second handed to the robot (6: the clip's; more: what finer sampling would recover)")
+    p.add_argument("--interp", default="cubic", choices=("cubic", "linear"), help="servo targets between waypoints")
+    p.add_argument("--no-velocity-ff", action="store_true", help="no velocity feed-forward (the arm lags kv/kp behind)")
     p.add_argument("--out", default="out/replay_demonstrations.json")
     a = p.parse_args(argv)
     t0 = time.time()
     rows, no_plan = [], 0
     for i in range(a.n):
         try:
-            row = replay(ev.trial_seed(a.seed, i), a.split, a.hz)
+            row = replay(ev.trial_seed(a.seed, i), a.split, a.hz, a.interp, not a.no_velocity_ff)
         except RuntimeError:  # the demonstrator finds no one-clip plan on this scene
             no_plan += 1
             continue
         rows.append(row)
         print(i, json.dumps(row), flush=True)
     R = {k: np.array([r[k] for r in rows], float) for k in ("start_iou", "demo_iou", "robot_iou", "robot_rot_err_deg")}
-    summary = dict(n=a.n, replayed=len(rows), no_plan=no_plan, seconds=round(time.time() - t0, 1),
+    summary = dict(n=a.n, hz=a.hz, interp=a.interp, velocity_ff=not a.no_velocity_ff, replayed=len(rows), no_plan=no_plan, seconds=round(time.time() - t0, 1),
                    mean_start_iou=float(R["start_iou"].mean()), mean_demo_iou=float(R["demo_iou"].mean()),
                    mean_robot_iou=float(R["robot_iou"].mean()),
                    median_robot_rot_err_deg=float(np.median(R["robot_rot_err_deg"])),

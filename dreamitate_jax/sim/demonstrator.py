@@ -559,12 +559,10 @@ def _segments(obj_pose, push, v: float):
 
 
 class _PushShapeDemo:
-    # elliptic friction cones: with pyramidal ones (and soft contacts) a foam shape under the
-    # paddle slipped sideways along it -- median 9-14 mm per push of 5-20 cm, up to 5 cm -- and
-    # the demonstrator's plans missed (3-step episodes: 68% -> 80% of 50 training scenes, 78% ->
-    # 84% of 50 test scenes).  Rotation and scooping did worse with them (50%, 92% of 50
-    # training scenes), so they keep the scene's pyramidal cones.
-    model_options = dict(cone=mujoco.mjtCone.mjCONE_ELLIPTIC, impratio=10.0)
+    # The scene carries the push-shape physics (elliptic cones, ``push_shape.OPTION_XML``).  They
+    # made the demonstrator's plans hit too (3-step episodes: 68% -> 80% of 50 training scenes,
+    # 78% -> 84% of 50 test scenes, before foresight).  Rotation and scooping did worse with
+    # them (50%, 92% of 50 training scenes), so they keep the scene's pyramidal cones.
 
     def __init__(self, m, scene, rng, t_end):
         self.m, self.meta, self.rng, self.t_end = m, scene.meta, rng, t_end
@@ -1205,14 +1203,12 @@ def _pose_T(entry) -> np.ndarray:
 
 
 def demo_model(task: str, scene: scenes.Scene, hand: bool = True) -> mujoco.MjModel:
-    """The demonstrator's world for ``scene``: its MJCF with the free-floating tool (and the
-    hand), a converged solver, and the task demonstrator's own physics options."""
+    """The demonstrator's world for ``scene``: its MJCF (and physics options) with the
+    free-floating tool (and the hand), and a converged solver."""
     m = mujoco.MjModel.from_xml_string(demo_scene_xml(scene, hand=hand))
-    # the tasks' options are tuned for MJX speed (4 Newton iterations); a kinematic tool pushing
+    # the tasks' options are tuned for MJX speed (4-20 Newton iterations); a kinematic tool pushing
     # light objects needs a converged solver, and C MuJoCo affords it
     m.opt.iterations, m.opt.ls_iterations = 50, 20
-    for k, v in getattr(_DEMOS[task], "model_options", {}).items():  # the person's world (see the demos)
-        setattr(m.opt, k, v)
     return m
 
 

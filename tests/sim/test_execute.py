@@ -58,3 +58,89 @@ def test_vmap_equals_loop():
     # the arm actually moved towards the targets (30 physics steps = 60 ms per trial)
     q_arm = np.asarray(qv)[:, list(h[0].qadr)]
     assert np.abs(q_arm - np.asarray(h[0].kin.home)).max() > 1e-3
+
+
+def test_servo_targets_spline_through_the_waypoints():
+    """The cubic targets pass through every knot, are C1 there, and the Catmull-Rom velocities
+    are exact for a quadratic motion; the linear targets are the straight segments."""
+    dt, n_first, n_sub = 0.002, 50, 20
+    h = np.array([n_first] + [n_sub] * 5) * dt
+    t = np.concatenate([[0.0], np.cumsum(h)])  # knot times
+    a, b = np.array([0.3, -1.2]), np.array([0.5, 0.1])
+    q = a[None] * t[:, None] ** 2 + b[None] * t[:, None] + 0.2  # (7, 2)
+    v = ex.knot_velocities(q, h)
+    np.testing.assert_allclose(v[0], 0.0)
+    np.testing.assert_allclose(v[-1], 0.0)
+    np.testing.assert_allclose(v[2:-1], (2 * a[None] * t[2:-1, None] + b[None]), atol=1e-9)  # exact for quadratics
+    np.testing.assert_allclose(v[1], (q[2] - q[1]) / h[1])
+    steps = [n_first] + [n_sub] * 5
+    c = ex.servo_targets(q, steps, dt)
+    ends = np.cumsum(steps) - 1
+    np.testing.assert_allclose(c[ends], q[1:], atol=1e-12)
+    # C1: the slope jump across a knot shrinks with the step (O(dt)); the linear one's does not
+    def jumps(interp, k):
+        cc = ex.servo_targets(q, [n * k for n in steps], dt / k, interp=interp)
+        dq, ee = np.diff(cc, axis=0) / (dt / k), np.cumsum([n * k for n in steps])[:-1] - 1
+        return np.array([np.abs(dq[e] - dq[e - 1]).max() for e in ee])
+    np.testing.assert_allclose(jumps("cubic", 2) / jumps("cubic", 1), 0.5, atol=0.05)
+    np.testing.assert_allclose(jumps("linear", 2) / jumps("linear", 1), 1.0, atol=0.05)
+    lin = ex.servo_targets(q, steps, dt, interp="linear")
+    seg = np.repeat(np.arange(6), steps)
+    s = np.concatenate([(np.arange(n) + 1.0) / n for n in steps])[:, None]
+    np.testing.assert_allclose(lin, q[seg] + s * (q[seg + 1] - q[seg]), atol=1e-12)
+    # feed-forward: (kv / kp) times the spline's own velocity; the JAX version is the same function
+    kp, kv = np.array([2000.0, 500.0]), np.array([200.0, 30.0])
+    ff = ex.servo_targets(q, steps, dt, kp, kv)
+    qd = (ff - c) / (kv / kp)
+    # segments 2-4 have exact tangents at both ends: there the spline is the quadratic itself
+    i = np.arange(ends[1] + 1, ends[4] + 1)
+    ts = (i + 1) * dt
+    np.testing.assert_allclose(c[i], a[None] * ts[:, None] ** 2 + b[None] * ts[:, None] + 0.2, atol=1e-12)
+    np.testing.assert_allclose(qd[i], 2 * a[None] * ts[:, None] + b[None], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda x: ex.servo_targets(x, steps, dt, kp, kv))(jnp.asarray(q, jnp.float32))),
+                               ff, atol=1e-5)
+
+
+def test_velocity_feed_forward_removes_the_servo_lag():
+    """A 20 cm sideways sweep in 1 s (6 waypoints per second): with velocity feed-forward the
+    UR5e's flange stays within a few millimetres of the spline, without it about kv / kp = 0.1 s
+    (~2 cm) behind; the gains come from the model's <position> servos."""
+    sc = ps.make_scene(jax.random.PRNGKey(0), "train", shape="L")
+    mj = sc.compile()
+    h = ex.arm_handles(mj, sc)
+    kp, kv = ex.servo_gains(mj, h[0].ctrladr)
+    np.testing.assert_allclose(kv / kp, [0.1, 0.1, 0.06, 0.06, 0.06, 0.06])
+    T = np.tile(np.eye(4), (7, 1, 1))
+    T[:, :3, :3] = ps.TOOL_DOWN
+    T[:, :3, 3] = np.stack([np.linspace(-0.1, 0.1, 7), np.zeros(7), np.full(7, 0.12)], -1)
+    errs = {}
+    for ff in (True, False):
+        cfg = ex.ExecConfig(waypoint_hz=6.0, velocity_ff=ff, settle_s=0.0)
+        d = ex.initial_data(mj, h)
+        sols = ex._ik_traj_jit(h[0].kin, jnp.asarray(T, jnp.float32), jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32), cfg=cfg.ik)
+        q_knots = np.concatenate([d.qpos[list(h[0].qadr)][None], np.asarray(sols.q, np.float64)])
+        steps = [500] + [83] * 6
+        ref = ex.servo_targets(q_knots, steps, mj.opt.timestep)
+        ctrl = ex.servo_targets(q_knots, steps, mj.opt.timestep, kp if ff else None, kv)
+        e = []
+        for i, c in enumerate(ctrl):
+            d.ctrl[list(h[0].ctrladr)] = c
+            mujoco.mj_step(mj, d)
+            if i >= 500 + 83:  # in the sweep
+                fa = ik.flange_pose(h[0].kin, jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32))
+                fr = ik.flange_pose(h[0].kin, jnp.asarray(ref[i], jnp.float32))
+                e.append(float(jnp.linalg.norm(fa[:3, 3] - fr[:3, 3])))
+        errs[ff] = np.median(e)
+    assert errs[True] < 3e-3 < 1e-2 < errs[False], errs
+
+
+def test_servo_gains_reject_other_actuators():
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint name="j"/><geom size=".1"/></body></worldbody>'
+        '<actuator><motor joint="j"/><position joint="j" kp="10" kv="2"/></actuator></mujoco>')
+    kp, kv = ex.servo_gains(m, [1])
+    assert kp[0] == 10.0 and kv[0] == 2.0
+    import pytest
+
+    with pytest.raises(ValueError, match="position"):
+        ex.servo_gains(m, [0])

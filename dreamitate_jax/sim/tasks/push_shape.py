@@ -38,6 +38,17 @@ STROKE = 0.025  # stroke width (m)
 THICKNESS = 0.02  # foam thickness (m)
 MAX_BOXES = 5
 UR5E_BASE = scenes.yaw_pose(0.0, 0.45, 0.0, -math.pi / 2)
+# The push-shape world's physics, for the demonstrations and the robot alike: elliptic friction
+# cones (impratio 10) and a Newton solver run to convergence.  With pyramidal cones a foam shape
+# under the paddle slides sideways along it (median 9-14 mm per 5-20 cm push, up to 5 cm), and
+# the robot replaying a demonstration, tracking it to 1 mm, ended elsewhere: mean IoU 0.62 with
+# pyramidal cones vs 0.83 with these, the demonstrations' own 0.89 (20 test scenes, 2026-12-15).
+# Elliptic cones need the iterations: with 4 (or 10) the replay fell to 0.04 (0.15); 20 gives the
+# same as 50.  The other tasks keep ``scenes.DEFAULT_OPTION``.
+OPTION_XML = (
+    '<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10" solver="Newton" '
+    'iterations="20" ls_iterations="20"><flag eulerdamp="disable"/></option>'
+)
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing at the table
 
 LETTERS = {  # glyph strokes (x0, y0, x1, y1) on the 4 x 6 grid
@@ -240,7 +251,7 @@ def make_scene(key, split: str = "train", shape: str | None = None, rig: StereoR
     mount = scenes.ArmMount("ur5e", "pusher", "", UR5E_BASE)
     rig = StereoRig.paper_default() if rig is None else rig
     xml = scenes.build_scene_xml("push_shape", [mount], _shape_xml(name, boxes, rgba, start), rig,
-                                 light_xml=scenes.random_light(rng))
+                                 light_xml=scenes.random_light(rng), option_xml=OPTION_XML)
     meta = dict(shape=name, boxes=boxes, start=start, target=target, symmetry=symmetry_order(name),
                 rgba=rgba, thickness=THICKNESS)
     return scenes.Scene(xml, "push_shape", split, (mount,), meta, rig)

@@ -123,7 +123,7 @@ def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squee
                       squeeze_right: float | None = None):
     """Scripted bimanual rotation ``(2, T, 4, 4)`` (left, right): both grippers come down on
     either side of the object along its y axis, squeeze it between their pads, carry it round
-    ``turn_deg`` CCW (negative: clockwise) about its centre, let go and lift.  ``squeeze``:
+    ``turn_deg`` CCW (negative: clockwise) about its centre, hold one waypoint, let go and lift.  ``squeeze``:
     how far (m) each pad's target lies inside the object's face (the arms' servos give);
     ``squeeze_right``: the right pad's, if different (negative: it stops short of the face)."""
     x, y, yaw = meta["start"]
@@ -156,6 +156,7 @@ def expert_trajectory(meta: dict, hz: float = 6.0, turn_deg: float = 45.0, squee
     seg(lambda a: poses(0.0, open_d, z + 0.1 * (1 - a)), 1.0)
     seg(lambda a: poses(0.0, open_d + (grip_d - open_d) * a, z), 1.0)
     seg(lambda a: poses(math.radians(turn_deg) * a, grip_d, z), 2.5)
+    seg(lambda a: poses(math.radians(turn_deg), grip_d, z), 1.0 / hz)  # hold: the object stops before the pads open
     seg(lambda a: poses(math.radians(turn_deg), grip_d + (open_d - grip_d) * a, z), 0.8)
     seg(lambda a: poses(math.radians(turn_deg), open_d, z + 0.1 * a), 0.8)
     L = np.stack([p[0] for p in out])
