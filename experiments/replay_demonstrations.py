@@ -2,9 +2,11 @@
 them: the bound on the whole policy behind a perfect generator *and* a perfect tracker.
 
 For each evaluation scene (``evaluate.trial_seed(seed, i)``, test split by default) the
-human-like demonstrator pushes once (one 2-s clip); its tool poses at the clip's 6 fps (frames
-1..12, as the policy would get them from a perfectly tracked dream) go through IK and the UR5e's
-position servos in C MuJoCo (``execute.execute_c``, the evaluation's own scene options), and the
+human-like demonstrator makes one 2-s step (one clip: a push, or a few pushes and nudges); its
+tool poses at the clip's 6 fps (frames 1..12, as the policy would get them from a perfectly
+tracked dream) go through IK and the UR5e's position servos in C MuJoCo (``execute.execute_c``
+with its default spline and velocity feed-forward unless ``--interp`` / ``--no-velocity-ff``
+say otherwise; the evaluation's own scene options), and the
 shape's end pose is scored with the task metric.  The demonstration's own score is reported
 beside it: the gap is what executing a 6-fps tool trajectory with a robot, in the evaluation's
 physics, loses.

@@ -119,14 +119,15 @@ def test_velocity_feed_forward_removes_the_servo_lag():
         d = ex.initial_data(mj, h)
         sols = ex._ik_traj_jit(h[0].kin, jnp.asarray(T, jnp.float32), jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32), cfg=cfg.ik)
         q_knots = np.concatenate([d.qpos[list(h[0].qadr)][None], np.asarray(sols.q, np.float64)])
-        steps = [500] + [83] * 6
+        n_sub = int(round(1.0 / (cfg.waypoint_hz * mj.opt.timestep)))  # as the executor schedules it
+        steps = [int(round(cfg.approach_s / mj.opt.timestep))] + [n_sub] * 6
         ref = ex.servo_targets(q_knots, steps, mj.opt.timestep)
         ctrl = ex.servo_targets(q_knots, steps, mj.opt.timestep, kp if ff else None, kv)
         e = []
         for i, c in enumerate(ctrl):
             d.ctrl[list(h[0].ctrladr)] = c
             mujoco.mj_step(mj, d)
-            if i >= 500 + 83:  # in the sweep
+            if i >= steps[0] + steps[1]:  # in the sweep
                 fa = ik.flange_pose(h[0].kin, jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32))
                 fr = ik.flange_pose(h[0].kin, jnp.asarray(ref[i], jnp.float32))
                 e.append(float(jnp.linalg.norm(fa[:3, 3] - fr[:3, 3])))
