@@ -38,7 +38,7 @@ def _cmd_track(args) -> int:
     from .realrig import parse_rgb, track_video
 
     doc = track_video(args.video, args.rig, args.mesh, args.units, args.out, tool_rgb=parse_rgb(args.tool_rgb),
-                      base_extrinsic=args.base_extrinsic)
+                      base_extrinsic=args.base_extrinsic, symmetry=args.symmetry)
     frames = "robot base and camera 1" if "T_base_tool" in doc else "camera 1"
     print(f"wrote {args.out} and its .json: {doc['frames']} tool poses at {doc['fps']:g} fps in {frames}, "
           f"{doc['n_valid']} valid")
@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--tool-rgb", default=None, help="the tool's colour R,G,B (0..255) for colour segmentation")
     t.add_argument("--base-extrinsic", default=None,
                    help="JSON with T_base_cam1 (camera 1 in the robot base frame): also writes T_base_tool")
+    t.add_argument("--symmetry", type=int, default=1,
+                   help="the tool's n-fold rotational symmetry about its z axis (2: looks the same turned 180 deg)")
     t.set_defaults(fn=_cmd_track)
 
     sub.add_parser("evaluate", add_help=False,

@@ -80,7 +80,7 @@ def run_oracle_demo(out_dir: str, seed: int, trials: int, progress: bool = True,
           "IK, execution and scoring are the real ones.")
     cfg = dp.PolicyConfig(width=width, height=height, samples=1)
     track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"),
-                             dp.default_track_config(width, height))
+                             dp.default_track_config(width, height, "pusher"))
     out, done, s = Path(out_dir), 0, seed
     while done < trials and s < seed + 4 * trials:  # scenes the demonstrator can solve (some have no push plan)
         try:

@@ -227,10 +227,12 @@ def read_packed_video(video_path, rig: StereoRig, packing=None):
 
 
 def track_video(video: str, rig_path: str, mesh_path: str, units: str, out: str, tool_rgb=None,
-                base_extrinsic: str | None = None, config=None) -> dict:
+                base_extrinsic: str | None = None, config=None, symmetry: int = 1) -> dict:
     """``dreamitate track``: track the tool through a packed stereo video; write ``out`` (npz)
     and ``out`` with ``.json`` (trajectory in camera 1, in the robot base when
-    ``base_extrinsic`` is given, per-frame scores and valid flags). Returns the JSON dict."""
+    ``base_extrinsic`` is given, per-frame scores and valid flags). ``symmetry``: the tool's
+    n-fold rotational symmetry about its z axis (the default tracker settings use it, see
+    ``policy.dreamitate.default_track_config``). Returns the JSON dict."""
     import io
 
     from .tracking.mesh import load_mesh
@@ -246,7 +248,7 @@ def track_video(video: str, rig_path: str, mesh_path: str, units: str, out: str,
     if config is None:
         from .policy.dreamitate import default_track_config
 
-        config = default_track_config(f1.shape[2], f1.shape[1])
+        config = default_track_config(f1.shape[2], f1.shape[1], symmetry=symmetry)
     res = track_stereo_video(f1, f2, rig, mesh, tool_rgb, config=config, background1=bg1, background2=bg2)
     T_c1 = np.asarray(res.T_cam1_tool, np.float64)
     valid = np.asarray(res.valid, bool)

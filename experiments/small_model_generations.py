@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     gen_s = time.time() - t0
 
     # the policy's tracker (settings for frames of this size)
-    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), size=(w, h))
+    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), size=(w, h), tool="pusher")
     s = cfg.split
     rows, t1 = [], time.time()
     for i, path in enumerate(paths):

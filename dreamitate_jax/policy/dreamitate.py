@@ -306,7 +306,7 @@ def make_generate_fn(pipeline_cfg, params, cfg: PolicyConfig) -> Callable:
     return generate_fn
 
 
-def default_track_config(width: int, height: int):
+def default_track_config(width: int, height: int, tool: Optional[str] = None, symmetry: Optional[int] = None):
     """The tracker's settings for frames of ``width x height``.
 
     Up to 256 px (the small models' 192x112) a lighter budget than the tracker's defaults
@@ -315,25 +315,35 @@ def default_track_config(width: int, height: int):
     validity from IoU 0.5 (a tool ~20 px long does not reach the full-size IoUs). Measured on
     the demonstrator's push of test scene ``trial_seed(6, 0)`` rendered at 192x112 (no hand):
     12 of 12 frames valid, translation error 1.2-2.6 mm; with 128 hypotheses and no stereo
-    hypotheses, 9 of 12 valid (the first three lost, 39-66 mm off). Larger frames: the
-    tracker's defaults."""
+    hypotheses, 9 of 12 valid (the first three lost, 39-66 mm off). At this size a thin
+    tool's heading is weakly seen, so the joint winner is also tried turned about the tool's
+    axis in 30-deg steps up to its ``symmetry`` order n about that axis (default: the ``tool``'s
+    in ``TOOL_SYMMETRIES``, else 1), i.e. 30 .. 360/n - 30 deg (30..150 for the pusher); and the neighbouring frames' poses are tried
+    twice (``TrackConfig.axis_turns_deg``, ``neighbour_rounds``; measured on the oracle dreams
+    of ``experiments/oracle_gap.py``, experiments/RESULTS.md). Larger frames: the tracker's
+    defaults."""
     from ..tracking.refine import RefineConfig
     from ..tracking.track import TrackConfig
 
+    n_sym = int(symmetry) if symmetry is not None else TOOL_SYMMETRIES.get(tool, 1)
+    if n_sym < 1:
+        raise ValueError(f"default_track_config: symmetry order must be >= 1, got {symmetry}")
     if max(int(width), int(height)) <= 256:
         return TrackConfig(refine=RefineConfig(coarse_size=24, fine_size=48, n_hypotheses=256, top_k=4, coarse_iters=4,
                                                fine_iters=8), coarse_faces=100, fine_faces=200, joint_top_k=2,
-                           joint_iters=6, redetect_thresh=0.5, valid_thresh=0.5)
+                           joint_iters=6, redetect_thresh=0.5, valid_thresh=0.5,
+                           axis_turns_deg=tuple(float(a) for a in range(30, 360 // n_sym, 30)),
+                           neighbour_rounds=2)
     return TrackConfig()
 
 
-def make_track_fn(mesh, tool_rgb=None, config=None, size=None) -> Callable:
+def make_track_fn(mesh, tool_rgb=None, config=None, size=None, tool: Optional[str] = None) -> Callable:
     """``track_fn(frames1 (T, h, w, 3), frames2, rig, background1, background2) -> TrackResult``
     (:func:`dreamitate_jax.tracking.track.track_stereo_video` with the meshes prepared once).
-    ``config`` default: :func:`default_track_config` of ``size = (w, h)`` (else the tracker's own)."""
+    ``config`` default: :func:`default_track_config` of ``size = (w, h)`` and ``tool`` (else the tracker's own)."""
     from ..tracking.track import TrackConfig, prepare_meshes, track_stereo_video
 
-    tc = config if config is not None else (default_track_config(*size) if size is not None else TrackConfig())
+    tc = config if config is not None else (default_track_config(*size, tool) if size is not None else TrackConfig())
     meshes = prepare_meshes(mesh, tc)
 
     def track_fn(frames1, frames2, rig, background1, background2):
@@ -385,7 +395,7 @@ class DreamitatePolicy:
                              f"{pipeline_cfg.num_frames}/{pipeline_cfg.split}")
         mesh = load_mesh(tools.tool_mesh_path(cfg.tool), "m") if mesh is None else mesh
         return cls(cfg, make_generate_fn(pipeline_cfg, params, cfg),
-                   make_track_fn(mesh, tool_rgb(cfg.tool), track_config, size=(cfg.width, cfg.height)))
+                   make_track_fn(mesh, tool_rgb(cfg.tool), track_config, size=(cfg.width, cfg.height), tool=cfg.tool))
 
     # ---- stages one by one
 

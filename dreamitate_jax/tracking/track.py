@@ -61,7 +61,14 @@ class TrackConfig:
     coarse_faces / fine_faces: face budgets of the scoring / refinement meshes;
     redetect_thresh: IoU below which a view is re-initialised; valid_thresh: final IoU a frame
     needs in both views to be valid; fusion: "joint" or "midpoint"; joint_iters/joint_sigma:
-    the joint refinement's LM iterations and softness schedule (crop px, geometric)."""
+    the joint refinement's LM iterations and softness schedule (crop px, geometric);
+    axis_turns_deg: after the joint refinement, the winner turned about the tool's own z axis
+    by each of these angles is refined jointly once more and kept if it fits both views better
+    (a thin tool seen small -- the pusher's paddle at 192x112 -- is often refined into a pose
+    that fits its shaft and not the paddle's heading, 45-90 deg off; the turns reach the right
+    basin). Empty: no second round; neighbour_rounds: then, this many times, each frame's
+    neighbours' poses (frames t - 1 and t + 1) are refined jointly against frame t and kept if
+    they fit better (a heading found in some frames spreads to the frames that missed it)."""
 
     refine: RefineConfig = field(default_factory=RefineConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -73,6 +80,8 @@ class TrackConfig:
     joint_iters: int = 8
     joint_top_k: int = 8
     joint_sigma: tuple = (1.0, 0.5)
+    axis_turns_deg: tuple = ()
+    neighbour_rounds: int = 0
 
 
 class TrackResult(NamedTuple):
@@ -214,6 +223,23 @@ def _scores_at(T_c1, mesh_f, o1, o2, T_c2_c1, rc):
     return jnp.stack([iou_score(T_c1, mesh_f, o1.cam, co1, rc, S), iou_score(T_c2_c1 @ T_c1, mesh_f, o2.cam, co2, rc, S)])
 
 
+def _turns_about_z(angles_deg) -> np.ndarray:
+    """``(A, 4, 4)`` float32 rotations about z by ``angles_deg`` (right-multiplied: the tool's own axis)."""
+    a = np.radians(np.asarray(angles_deg, np.float64))
+    T = np.tile(np.eye(4), (len(a), 1, 1))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
+    return T.astype(np.float32)
+
+
+def _select(T_c, iou_c, found):
+    """Per frame, the candidate ``(T, C, 4, 4)`` with the highest IoU ``(T, C, 2)`` summed over
+    the views that found the tool (a non-finite candidate never); returns ``(T (T, 4, 4), iou (T, 2))``."""
+    u = jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1)
+    best = jnp.argmax(jnp.where(jnp.all(jnp.isfinite(T_c), (-1, -2)), u, -1.0), -1)
+    return (jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0],
+            jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
+
+
 @partial(jax.jit, static_argnames=("cfg",))
 def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
     T_views, s_views = track_views(mesh_c, mesh_f, obs, rotations, cfg)
@@ -239,9 +265,17 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
         joint = jax.vmap(jax.vmap(_joint_refine, in_axes=(0, None, None, None, None, None)),
                          in_axes=(0, None, 0, 0, None, None))
         T_c, iou_c = joint(cands, mesh_f, o1, o2, T_c2_c1, cfg)  # (T, C, 4, 4), (T, C, 2)
-        best = jnp.argmax(jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1), -1)
-        T_fused = jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0]
-        ious = jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0]
+        select = partial(_select, found=found)
+        if cfg.axis_turns_deg:
+            turns = jnp.asarray(_turns_about_z(cfg.axis_turns_deg))  # (A, 4, 4)
+            T_t, iou_t = joint(select(T_c, iou_c)[0][:, None] @ turns[None], mesh_f, o1, o2, T_c2_c1, cfg)
+            T_c, iou_c = jnp.concatenate([T_c, T_t], 1), jnp.concatenate([iou_c, iou_t], 1)
+        for _ in range(cfg.neighbour_rounds):
+            T_s = select(T_c, iou_c)[0]
+            nb = jnp.stack([jnp.concatenate([T_s[:1], T_s[:-1]]), jnp.concatenate([T_s[1:], T_s[-1:]])], 1)
+            T_n, iou_n = joint(nb, mesh_f, o1, o2, T_c2_c1, cfg)
+            T_c, iou_c = jnp.concatenate([T_c, T_n], 1), jnp.concatenate([iou_c, iou_n], 1)
+        T_fused, ious = select(T_c, iou_c)
     elif cfg.fusion == "midpoint":
         T_fused = T_mid
         ious = jax.vmap(_scores_at, in_axes=(0, None, 0, 0, None, None))(T_mid, mesh_f, o1, o2, T_c2_c1, cfg.refine)

@@ -159,7 +159,7 @@ def test_policy_config_validation():
 
 
 # the tracker settings of the known-good-video tests (those of the policy at 192x112)
-TRACK = dp.default_track_config(192, 112)
+TRACK = dp.default_track_config(192, 112, "pusher")
 
 
 def demonstration_clip(scene_seed, W, H):
@@ -340,7 +340,7 @@ def test_track_cli_recovers_known_poses(known_good, tmp_path, capsys, monkeypatc
     rgb = ",".join(str(int(round(255 * c))) for c in tools.tool_spec("pusher").rgba[:3])
     rc = cli.main(["track", "--video", str(vp), "--rig", str(gen / "video.rig.json"),
                    "--mesh", str(tools.tool_mesh_path("pusher")), "--units", "m", "--out", str(out),
-                   "--tool-rgb", rgb, "--base-extrinsic", str(tmp_path / "base.json")])
+                   "--tool-rgb", rgb, "--symmetry", "2", "--base-extrinsic", str(tmp_path / "base.json")])
     assert rc == 0, capsys.readouterr().err
     print("tracker result reused:", bool(reused))
     z = np.load(out)
@@ -358,3 +358,50 @@ def test_track_cli_recovers_known_poses(known_good, tmp_path, capsys, monkeypatc
     np.testing.assert_allclose(err_b, err_c1, atol=1e-6)  # a rigid change of frame keeps the errors
     np.testing.assert_allclose(np.asarray(doc["T_base_tool"]), z["T_base_tool"], atol=1e-5)
     assert doc["background2"] == "input image"
+
+
+def _heading_error_deg(T_est, T_true, tool="pusher"):
+    """Per frame, the angle (deg) between the estimated and the true heading of the tool's x axis
+    in the world's horizontal plane, the smaller over the tool's symmetries."""
+    out = []
+    for Re, Rt in zip(np.asarray(T_est)[:, :3, :3], np.asarray(T_true)[:, :3, :3]):
+        errs = []
+        for S in dp.symmetry_rotations(tool):
+            xe, xt = (Re @ S)[:2, 0], Rt[:2, 0]
+            errs.append(abs(math.degrees(math.atan2(xe[0] * xt[1] - xe[1] * xt[0], xe @ xt))))
+        out.append(min(errs))
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_tracker_finds_the_paddle_heading_at_model_resolution(tmp_path):
+    """The oracle dream of evaluation seed 10 (a cross) at 192x112, through the harness: the
+    pusher's paddle is ~12 x 3 px there, and without ``axis_turns_deg`` / ``neighbour_rounds``
+    the tracker fitted the shaft but not the paddle, 46-89 deg off in 8 of its 10 valid frames
+    (median 72 deg; experiments/oracle_gap.py). With the small-frame defaults it finds the
+    heading (measured median 6.6 deg, 12 of 12 frames valid)."""
+    from dreamitate_jax import evaluate as ev
+    from dreamitate_jax.policy.oracle import oracle_generate_fn
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking.mesh import load_mesh
+
+    W, H, SEED = 192, 112, 10
+    video, T_true, _ = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
+    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), TRACK)
+    got = []
+
+    def track_fn(*a):
+        got.append(jax.tree_util.tree_map(np.asarray, track(*a)))
+        got.append(a[2])
+        return got[0]
+
+    policy = dp.DreamitatePolicy(dp.PolicyConfig(width=W, height=H, samples=1), oracle_generate_fn(video), track_fn)
+    ecfg = ev.EvalConfig(trials=1, seed=SEED, samples=1, chunks=1, resample=0, backend="c", camera_size=(W, H),
+                         target_overlay=False, figures=0, videos=0, progress=False)
+    ev.evaluate(policy, ecfg, tmp_path / "eval", log=lambda *a: None)
+    res, rig = got
+    valid = np.asarray(res.valid, bool)
+    T_w = np.asarray(dp.camera_to_world(res.T_cam1_tool, rig.T_world_cam1), np.float64)
+    err = _heading_error_deg(T_w, T_true)[valid]
+    assert valid.sum() >= 10, res.score_views
+    assert np.median(err) < 15.0, err
