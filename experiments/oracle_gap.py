@@ -29,20 +29,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def pose_errors(T_est, T_true, symmetries):
-    """Per-frame (translation mm, rotation deg, yaw deg) of ``T_est (T, 4, 4)`` against
-    ``T_true``; rotations compared up to the tool's symmetries ``(K, 3, 3)`` (tool frame)."""
+    """Per-frame (translation mm, rotation deg, heading deg) of ``T_est (T, 4, 4)`` against
+    ``T_true``; rotation and heading (the yaw of an axis-down tool,
+    :func:`dreamitate_jax.tracking.metrics.heading_error_deg`) the smaller over the tool's
+    symmetries ``(K, 3, 3)`` (tool frame)."""
+    from dreamitate_jax.tracking.metrics import heading_error_deg
+
     T_est, T_true = np.asarray(T_est, np.float64), np.asarray(T_true, np.float64)
     dt = np.linalg.norm(T_est[:, :3, 3] - T_true[:, :3, 3], axis=-1) * 1000
-    rot, yaw = [], []
-    for Re, Rt in zip(T_est[:, :3, :3], T_true[:, :3, :3]):
-        cands = Re[None] @ np.asarray(symmetries)
-        c = np.clip((np.einsum("kij,ij->k", cands, Rt) - 1) / 2, -1, 1)
-        k = int(np.argmax(c))
-        rot.append(np.degrees(np.arccos(c[k])))
-        # yaw: the heading of the tool's x axis in the world plane
-        xe, xt = cands[k][:2, 0], Rt[:2, 0]
-        yaw.append(abs(np.degrees(np.arctan2(xe[0] * xt[1] - xe[1] * xt[0], xe @ xt))))
-    return dt, np.array(rot), np.array(yaw)
+    c = (np.einsum("tkij,tij->tk", T_est[:, None, :3, :3] @ np.asarray(symmetries), T_true[:, :3, :3]) - 1) / 2
+    rot = np.degrees(np.arccos(np.clip(c, -1, 1))).min(-1)
+    return dt, rot, heading_error_deg(T_est, T_true, symmetries)
 
 
 def run_scene(s: int, width: int, height: int, out: Path, track_real) -> dict:

@@ -318,8 +318,8 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     hypotheses, 9 of 12 valid (the first three lost, 39-66 mm off). At this size a thin
     tool's heading is weakly seen, so the joint winner is also tried turned about the tool's
     axis in 30-deg steps up to its ``symmetry`` order n about that axis (default: the ``tool``'s
-    in ``TOOL_SYMMETRIES``, else 1), i.e. 30 .. 360/n - 30 deg (30..150 for the pusher); and the neighbouring frames' poses are tried
-    twice (``TrackConfig.axis_turns_deg``, ``neighbour_rounds``; measured on the oracle dreams
+    in ``TOOL_SYMMETRIES``, else 1), i.e. 30 .. 360/n - 30 deg (30..150 for the pusher); and
+    the neighbouring frames' poses are tried twice (``TrackConfig.axis_turns_deg``, ``neighbour_rounds``; measured on the oracle dreams
     of ``experiments/oracle_gap.py``, experiments/RESULTS.md). Larger frames: the tracker's
     defaults."""
     from ..tracking.refine import RefineConfig

@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["rotation_error_deg", "translation_error_mm", "add", "add_s", "pose_errors"]
+__all__ = ["rotation_error_deg", "translation_error_mm", "add", "add_s", "pose_errors", "heading_error_deg"]
 
 
 def rotation_error_deg(T_est, T_gt):
@@ -79,3 +79,19 @@ def pose_errors(T_est, T_gt, pts=None) -> dict:
         out["add_mm"] = 1000.0 * add(T_est, T_gt, pts)
         out["adds_mm"] = 1000.0 * add_s(T_est, T_gt, pts)
     return out
+
+
+def heading_error_deg(T_est, T_gt, symmetries=None):
+    """Per pose, the angle (deg) between the estimated and the true heading of the tool's x axis
+    in the world's horizontal plane (``T (..., 4, 4)`` in a z-up frame), the smallest over the
+    tool's ``symmetries (K, 3, 3)`` (tool-frame rotations under which it looks the same; default
+    none). For a tool held axis-down (the pusher) this is its yaw error."""
+    import numpy as np
+
+    Re = np.asarray(T_est, np.float64)[..., :3, :3]
+    Rt = np.asarray(T_gt, np.float64)[..., :3, :3]
+    S = np.eye(3)[None] if symmetries is None else np.asarray(symmetries, np.float64)
+    xe = np.einsum("...ij,kj->...ki", Re, S[:, :, 0])[..., :2]  # (..., K, 2): x axis of R @ S_k
+    xt = Rt[..., None, :2, 0]
+    ang = np.degrees(np.abs(np.arctan2(xe[..., 0] * xt[..., 1] - xe[..., 1] * xt[..., 0], np.sum(xe * xt, -1))))
+    return ang.min(-1)

@@ -360,30 +360,18 @@ def test_track_cli_recovers_known_poses(known_good, tmp_path, capsys, monkeypatc
     assert doc["background2"] == "input image"
 
 
-def _heading_error_deg(T_est, T_true, tool="pusher"):
-    """Per frame, the angle (deg) between the estimated and the true heading of the tool's x axis
-    in the world's horizontal plane, the smaller over the tool's symmetries."""
-    out = []
-    for Re, Rt in zip(np.asarray(T_est)[:, :3, :3], np.asarray(T_true)[:, :3, :3]):
-        errs = []
-        for S in dp.symmetry_rotations(tool):
-            xe, xt = (Re @ S)[:2, 0], Rt[:2, 0]
-            errs.append(abs(math.degrees(math.atan2(xe[0] * xt[1] - xe[1] * xt[0], xe @ xt))))
-        out.append(min(errs))
-    return np.array(out)
-
-
 @pytest.mark.slow
 def test_tracker_finds_the_paddle_heading_at_model_resolution(tmp_path):
     """The oracle dream of evaluation seed 10 (a cross) at 192x112, through the harness: the
     pusher's paddle is ~12 x 3 px there, and without ``axis_turns_deg`` / ``neighbour_rounds``
-    the tracker fitted the shaft but not the paddle, 46-89 deg off in 8 of its 10 valid frames
+    the tracker fitted the shaft but not the paddle, 46-89 deg off in all of its 10 valid frames
     (median 72 deg; experiments/oracle_gap.py). With the small-frame defaults it finds the
     heading (measured median 6.6 deg, 12 of 12 frames valid)."""
     from dreamitate_jax import evaluate as ev
     from dreamitate_jax.policy.oracle import oracle_generate_fn
     from dreamitate_jax.sim import tools
     from dreamitate_jax.tracking.mesh import load_mesh
+    from dreamitate_jax.tracking.metrics import heading_error_deg
 
     W, H, SEED = 192, 112, 10
     video, T_true, _ = demonstration_clip(ev.trial_seed(SEED, 0), W, H)
@@ -402,6 +390,6 @@ def test_tracker_finds_the_paddle_heading_at_model_resolution(tmp_path):
     res, rig = got
     valid = np.asarray(res.valid, bool)
     T_w = np.asarray(dp.camera_to_world(res.T_cam1_tool, rig.T_world_cam1), np.float64)
-    err = _heading_error_deg(T_w, T_true)[valid]
+    err = heading_error_deg(T_w, T_true, dp.symmetry_rotations("pusher"))[valid]
     assert valid.sum() >= 10, res.score_views
     assert np.median(err) < 15.0, err

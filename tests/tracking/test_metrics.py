@@ -5,7 +5,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from dreamitate_jax.tracking.metrics import add, add_s, pose_errors, rotation_error_deg, translation_error_mm
+from dreamitate_jax.tracking.metrics import (add, add_s, heading_error_deg, pose_errors, rotation_error_deg,
+                                             translation_error_mm)
 
 
 def _poses(n, seed):
@@ -51,3 +52,23 @@ def test_add_and_adds_vs_scipy_kdtree():
     e = jax.jit(pose_errors)(jnp.asarray(Tr, jnp.float32), jnp.eye(4), jnp.asarray(ring, jnp.float32))
     assert float(e["adds_mm"]) < 0.25 and float(e["add_mm"]) > 30.0
     assert abs(float(e["re_deg"]) - np.degrees(0.7)) < 1e-3
+
+
+def test_heading_error_of_an_axis_down_tool_vs_its_yaw():
+    """A tool held axis-down (scipy: intrinsic Z then X by 180 deg) with yaw psi; the estimate
+    has yaw psi + delta and a small tilt, which does not change the heading's angle much.
+    Reference: the wrapped yaw difference, and with a 180-deg symmetry min(|d|, 180 - |d|)."""
+    rng = np.random.default_rng(0)
+    psi = rng.uniform(-180, 180, 64)
+    delta = rng.uniform(-179, 179, 64)
+    Tg = np.tile(np.eye(4), (64, 1, 1))
+    Te = Tg.copy()
+    Tg[:, :3, :3] = Rotation.from_euler("ZX", np.c_[psi, np.full(64, 180.0)], degrees=True).as_matrix()
+    Te[:, :3, :3] = Rotation.from_euler("ZX", np.c_[psi + delta, np.full(64, 180.0)], degrees=True).as_matrix()
+    np.testing.assert_allclose(heading_error_deg(Te, Tg), np.abs(delta), atol=1e-6)
+    flip = np.stack([np.eye(3), np.diag([-1.0, -1.0, 1.0])])  # 180 deg about the tool's z
+    np.testing.assert_allclose(heading_error_deg(Te, Tg, flip), np.minimum(np.abs(delta), 180 - np.abs(delta)),
+                               atol=1e-6)
+    # a 3-deg tilt about the tool's x keeps the heading of x exactly
+    Te[:, :3, :3] = Te[:, :3, :3] @ Rotation.from_rotvec([np.radians(3.0), 0, 0]).as_matrix()
+    np.testing.assert_allclose(heading_error_deg(Te, Tg), np.abs(delta), atol=1e-6)
