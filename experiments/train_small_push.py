@@ -46,6 +46,9 @@ def main(argv=None) -> int:
     p.add_argument("--vae-seconds", type=float, default=None, help="wall-clock budget of the VAE stage")
     p.add_argument("--vae-batch", type=int, default=8)
     p.add_argument("--vae-lr", type=float, default=2e-4)
+    p.add_argument("--vae-b1", type=float, default=0.5, help="Adam b1 of the VAE stage")
+    p.add_argument("--vae-b2", type=float, default=0.9, help="Adam b2 of the VAE stage")
+    p.add_argument("--vae-warmup", type=int, default=100, help="VAE learning-rate warm-up steps")
     p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
     p.add_argument("--unet-seconds", type=float, default=None, help="wall-clock budget of this run's UNet stage")
     p.add_argument("--total-seconds", type=float, default=None,
@@ -92,11 +95,18 @@ def main(argv=None) -> int:
         t0 = time.time()
         pcfg = train_cli.model_config(a.config, a.width, a.height)
         vae_seconds = a.vae_seconds
-        if deadline is not None:  # leave the UNet stage at least 2/3 of what is left
-            left = (deadline - time.time()) / 3
-            vae_seconds = left if vae_seconds is None else min(vae_seconds, left)
+        if deadline is not None and a.stage != "vae":
+            # without --vae-seconds the UNet stage keeps 2/3 of what is left; with it, the VAE
+            # gets what was asked as long as the UNet stage keeps at least 2 minutes
+            left = deadline - time.time()
+            vae_seconds = left / 3 if vae_seconds is None else min(vae_seconds, left - 120.0)
+            if vae_seconds <= 0:
+                raise ValueError(f"--total-seconds: {left:.0f} s left before the export margin, too little "
+                                 "for a VAE stage and 2 minutes of UNet training")
+        elif deadline is not None:
+            vae_seconds = deadline - time.time() if vae_seconds is None else min(vae_seconds, deadline - time.time())
         vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk,
-                                 max_frames=a.vae_frames)
+                                 max_frames=a.vae_frames, b1=a.vae_b1, b2=a.vae_b2, warmup_steps=a.vae_warmup)
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
                             spec=spec, max_steps=a.vae_steps, workers=a.workers, prefetch=4, cache_dir=cache)
         try:

@@ -87,6 +87,7 @@ __all__ = [
     "encode_batch",
     "make_loss_fn",
     "make_train_step",
+    "ema_decay_at",
     "full_params",
     "EventWriter",
     "count_leaves",
@@ -129,7 +130,10 @@ class TrainConfig:
     constant lr 1e-5, no EMA). ``warmup_steps`` ramps the lr linearly from 0 (0 = none);
     ``schedule`` "constant" or "cosine" (to ``lr * end_lr_factor`` at ``steps``).
     ``grad_clip`` is the global-norm clip (None: off; the released code does not clip).
-    ``ema_decay`` None disables the EMA copy. ``compute_dtype`` overrides the UNet's compute
+    ``ema_decay`` None disables the EMA copy; ``ema_warmup`` ramps the decay of step t as
+    ``min(ema_decay, (1 + t) / (10 + t))`` (the convention of diffusers' EMAModel and timm), so a
+    short run's EMA is not dominated by the random init: at a constant 0.999 the init still
+    weighs 0.999^1000 = 37% after 1000 steps. ``compute_dtype`` overrides the UNet's compute
     dtype ("bfloat16" on GPU); params and optimizer state stay fp32.
     ``vae_encode_chunk``: frames encoded at a time by the frozen VAE (lax.map; bounds memory).
     """
@@ -150,6 +154,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float | None = 1.0
     ema_decay: float | None = None
+    ema_warmup: bool = True
     trainable: str = "attention"
     train_embedder: bool = False
     remat: str = "none"
@@ -417,6 +422,16 @@ def abstract_train_state(pcfg, cfg: TrainConfig):
     return jax.eval_shape(fresh, jax.random.PRNGKey(0))
 
 
+def ema_decay_at(tcfg: TrainConfig, step):
+    """The EMA decay applied at (0-based) ``step``: ``ema_decay``, ramped up by ``ema_warmup``."""
+    if tcfg.ema_decay is None:
+        raise ValueError("ema_decay_at: TrainConfig.ema_decay is None (no EMA)")
+    if not tcfg.ema_warmup:
+        return jnp.asarray(tcfg.ema_decay, jnp.float32)
+    t = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(jnp.float32(tcfg.ema_decay), (1.0 + t) / (10.0 + t))
+
+
 def full_params(state: TrainState, ema: bool = False):
     """The pipeline params {"unet", "vae", "embedder"} (with the EMA weights if ``ema``)."""
     p = state.ema_params if (ema and state.ema_params is not None) else state.params
@@ -564,7 +579,7 @@ def make_train_step(pcfg, tcfg: TrainConfig, *, jit: bool = True, donate: bool =
         params = optax.apply_updates(state.params, updates)
         ema = state.ema_params
         if ema is not None:
-            ema = optax.incremental_update(params, ema, 1.0 - tcfg.ema_decay)
+            ema = optax.incremental_update(params, ema, 1.0 - ema_decay_at(tcfg, state.step))
         metrics = {
             "loss": loss,
             "grad_norm": gnorm,

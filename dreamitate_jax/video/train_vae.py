@@ -47,6 +47,8 @@ class VAETrainConfig:
     kl_weight: float = 1e-6
     grad_weight: float = 1.0
     grad_clip: float | None = 1.0
+    b1: float = 0.5  # Adam moments (LDM's autoencoders use 0.5 / 0.9)
+    b2: float = 0.9
     decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
     max_frames: int | None = None  # train on the first frames of each clip only (cheaper; CPU)
 
@@ -55,6 +57,8 @@ class VAETrainConfig:
             raise ValueError(f"VAETrainConfig: lr > 0, steps >= 1, warmup_steps >= 0 required, got {self}")
         if self.kl_weight < 0 or self.grad_weight < 0:
             raise ValueError("VAETrainConfig: kl_weight and grad_weight must be >= 0")
+        if not (0.0 <= self.b1 < 1.0 and 0.0 <= self.b2 < 1.0):
+            raise ValueError(f"VAETrainConfig: Adam b1, b2 must lie in [0, 1), got {self.b1}, {self.b2}")
 
 
 @flax.struct.dataclass
@@ -65,10 +69,10 @@ class VAEState:
 
 
 def _tx(cfg: VAETrainConfig):
-    sched = optax.join_schedules([optax.linear_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 1)),
-                                  optax.constant_schedule(cfg.lr)], [max(cfg.warmup_steps, 1)])
+    sched = optax.constant_schedule(cfg.lr) if cfg.warmup_steps == 0 else optax.join_schedules(
+        [optax.linear_schedule(0.0, cfg.lr, cfg.warmup_steps), optax.constant_schedule(cfg.lr)], [cfg.warmup_steps])
     parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip else []
-    return optax.chain(*parts, optax.adam(sched, b1=0.5, b2=0.9))
+    return optax.chain(*parts, optax.adam(sched, b1=cfg.b1, b2=cfg.b2))
 
 
 def _to_unit(frames):

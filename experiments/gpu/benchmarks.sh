@@ -12,6 +12,7 @@ for stage in ${STAGES:-track sim train unet}; do
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
     unetq) cmd="python3 benchmarks/unet_step.py --skip-torch --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours: default vs both variants
+    unetd) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours (default, both variants) vs diffusers eager
     unetv) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm matmul fast_norm+matmul --profile /tmp/unet_prof --profile-top 25 --out $OUT/unet_step.jsonl";;
     *) echo "unknown stage $stage"; continue;;
   esac

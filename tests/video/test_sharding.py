@@ -243,10 +243,11 @@ def test_attention_mask_changes_only_attention_params_and_ema(steps):
     # gradient (and no Adam step); every other attention leaf moves, nothing else does
     still = {k for k in want if "/attn2/to_q/" in k or "/attn2/to_k/" in k}
     assert still and changed == want - still, sorted((want - still) ^ changed)[:5]
-    ema = steps["ema"]  # over the trainable leaves: EMA * old + (1 - EMA) * new
+    ema = steps["ema"]  # over the trainable leaves: d * old + (1 - d) * new
     assert {"unet/" + k.split("unet/", 1)[1] for k in ema} == want
+    d = min(EMA, 1.0 / 10.0)  # step 0 of the EMA warm-up, (1 + t) / (10 + t)
     for k, v in ema.items():
-        np.testing.assert_allclose(v, EMA * before[k] + (1 - EMA) * one[k], rtol=1e-6, atol=1e-7, err_msg=k)
+        np.testing.assert_allclose(v, d * before[k] + (1 - d) * one[k], rtol=1e-6, atol=1e-7, err_msg=k)
 
 
 def test_param_spec_rules():

@@ -217,3 +217,18 @@ def test_remat_and_bf16_steps_trace(remat, dtype):
     assert ("remat" in jaxpr or "checkpoint" in jaxpr)
     if dtype == "bfloat16":
         assert "bf16" in jaxpr
+
+
+def test_ema_decay_warms_up_then_holds():
+    """(1 + t) / (10 + t) below ``ema_decay``, then ``ema_decay``; off: constant. A constant 0.999
+    would leave 0.999 ** 1000 = 37% of the random init in the EMA of a 1000-step run."""
+    tcfg = T.TrainConfig(ema_decay=0.999)
+    for t, want in ((0, 0.1), (10, 11 / 20), (90, 0.91), (8990, 0.999), (10 ** 6, 0.999)):
+        assert float(T.ema_decay_at(tcfg, t)) == pytest.approx(want, rel=1e-6), t
+    flat = T.TrainConfig(ema_decay=0.999, ema_warmup=False)
+    assert float(T.ema_decay_at(flat, 0)) == pytest.approx(0.999, rel=1e-7)
+    # the init's weight left in the EMA after n steps: prod of the decays (here < 1e-3 at n = 1000)
+    w = np.prod([float(T.ema_decay_at(tcfg, t)) for t in range(1000)])
+    assert w < 1e-3 and 0.999 ** 1000 > 0.36
+    with pytest.raises(ValueError, match="no EMA"):
+        T.ema_decay_at(T.TrainConfig(ema_decay=None), 0)

@@ -75,3 +75,19 @@ def test_train_vae_history_ends_at_the_last_step():
     params, vcfg, hist = TV.train_vae(batches, VCFG, cfg, jax.random.PRNGKey(0), log=logs.append, log_every=50)
     assert [h["step"] for h in hist] == [3] and np.isfinite(hist[-1]["psnr"]) and len(logs) == 1
     assert vcfg.scaling_factor > 0
+
+
+def test_adam_moments_are_configurable_and_checked():
+    import pytest
+
+    assert TV.VAETrainConfig().b1 == 0.5 and TV.VAETrainConfig().b2 == 0.9  # LDM's autoencoder setting
+    for bad in (dict(b1=1.0), dict(b2=-0.1)):
+        with pytest.raises(ValueError, match="b1, b2"):
+            TV.VAETrainConfig(**bad)
+    # b1 = 0 makes Adam's first update exactly -lr * sign(g) (bias-corrected, eps aside)
+    cfg = TV.VAETrainConfig(lr=1e-2, warmup_steps=0, b1=0.0, b2=0.99, grad_clip=None)
+    tx = TV._tx(cfg)
+    p = {"w": jnp.ones((3,))}
+    g = {"w": jnp.asarray([2.0, -0.5, 1e-3])}
+    upd, _ = tx.update(g, tx.init(p), p)
+    np.testing.assert_allclose(np.asarray(upd["w"]), -1e-2 * np.sign(np.asarray(g["w"])), rtol=1e-4)
