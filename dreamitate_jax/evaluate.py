@@ -49,7 +49,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from .camera import atomic_write_bytes
+from .camera import atomic_write_bytes, atomic_write_npz
 
 __all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "hide_arm_geoms",
            "push_target_overlay",
@@ -222,14 +222,6 @@ def render_tool_clip(scene, T_world_tool, split: int = 13):
 
 def _atomic_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
-
-
-def _atomic_npz(path: Path, **arrays) -> None:
-    import io
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def _json_default(o):
@@ -601,7 +593,7 @@ def _finish_trial(tr: _Trial, cfg: EvalConfig, fp: str, out: Path, policy) -> di
                 arrays[f"r{r}_c{c}_{k}"] = np.asarray(v)
         for c, q in enumerate(tr.qpos_chunks[r]):
             arrays[f"r{r}_c{c}_qpos"] = q
-    _atomic_npz(base.with_suffix(".npz"), **arrays)
+    atomic_write_npz(base.with_suffix(".npz"), **arrays)
     best_r = int(np.argmax(rec.get("rollout_iou", [0.0])))
     if tr.index < cfg.figures:
         png = make_figure(tr, best_r, policy)

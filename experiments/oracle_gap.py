@@ -45,7 +45,7 @@ def pose_errors(T_est, T_true, symmetries):
 def run_scene(s: int, width: int, height: int, out: Path, track_real) -> dict:
     from dreamitate_jax import evaluate as ev
     from dreamitate_jax import geometry as geo
-    from dreamitate_jax.evaluate import _atomic_npz
+    from dreamitate_jax.camera import atomic_write_npz
     from dreamitate_jax.policy import dreamitate as dp
     from dreamitate_jax.policy.oracle import demonstration_clip, oracle_generate_fn
     from dreamitate_jax.tracking.track import TrackResult
@@ -58,7 +58,7 @@ def run_scene(s: int, width: int, height: int, out: Path, track_real) -> dict:
         rec["res"] = track_real(f1, f2, rig, b1, b2)
         rec["rig"] = rig
         (out / f"seed_{s}").mkdir(parents=True, exist_ok=True)  # what the tracker saw, for diagnosis
-        _atomic_npz(out / f"seed_{s}" / "track_inputs.npz", frames1=f1, frames2=f2, background1=b1, background2=b2,
+        atomic_write_npz(out / f"seed_{s}" / "track_inputs.npz", frames1=f1, frames2=f2, background1=b1, background2=b2,
                     T_world_tool_true=T_true, T_world_cam1=np.asarray(rig.T_world_cam1))
         return rec["res"]
 

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from dreamitate_jax.camera import atomic_write_text
+    from dreamitate_jax.camera import atomic_write_bytes, atomic_write_text
     from dreamitate_jax.data.clips import task_spec
     from dreamitate_jax.data.loader import ClipLoader
     from dreamitate_jax.policy import dreamitate as dp
@@ -123,10 +123,10 @@ def main(argv=None) -> int:
     split = pcfg.split
     sel = lambda v: np.concatenate([v[:split:2], v[split::2]], 0)
     strip = np.concatenate([np.concatenate(list(sel(x)), 1), np.concatenate(list(sel(y)), 1)], 0)
-    tmp = out / ".vae_strip.tmp.png"
-    if not cv2.imwrite(str(tmp), strip[..., ::-1]):
-        raise ValueError(f"{out}: cannot write the PNG strip")
-    tmp.replace(out / "vae_strip.png")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(strip[..., ::-1]))
+    if not ok:
+        raise ValueError(f"{out}: cannot encode the PNG strip")
+    atomic_write_bytes(out / "vae_strip.png", png.tobytes())
     atomic_write_text(out / "vae_reconstruction.json", json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k != "per_clip"}), flush=True)
     return 0

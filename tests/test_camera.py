@@ -222,3 +222,25 @@ def test_cli_rig(tmp_path, capsys):
     path.write_text(json.dumps(d))
     assert main(["rig", "show", str(path)]) == 2
     assert "cam1.fx" in capsys.readouterr().err
+
+
+def test_atomic_write_npz_round_trip_and_failure_leaves_old_file(tmp_path, monkeypatch):
+    import os
+
+    from dreamitate_jax.camera import atomic_write_npz
+
+    p = tmp_path / "a.npz"
+    atomic_write_npz(p, x=np.arange(4), y=np.eye(2, dtype=np.float32))
+    with np.load(p) as z:
+        np.testing.assert_array_equal(z["x"], np.arange(4))
+        assert z["y"].dtype == np.float32
+    def broken_replace(*a):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(os, "replace", broken_replace)
+    with pytest.raises(OSError, match="disk gone"):
+        atomic_write_npz(p, x=np.zeros(9))  # the rename fails: the old file stays whole
+    monkeypatch.undo()
+    with np.load(p) as z:
+        np.testing.assert_array_equal(z["x"], np.arange(4))
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["a.npz"]
