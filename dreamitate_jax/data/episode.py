@@ -74,7 +74,7 @@ __all__ = [
     "EpisodeMeta", "ToolPoses", "EpisodeInfo", "Episode", "make_tool_poses", "EpisodeWriter",
     "write_episode",
     "open_episode", "read_episode", "read_episode_frames", "list_episodes", "EpisodeListing",
-    "remove_stale_tmp",
+    "remove_stale_tmp", "resize_episode",
 ]
 
 
@@ -597,6 +597,33 @@ def read_episode_frames(info: EpisodeInfo, indices: Sequence[int] | np.ndarray) 
     f1, _ = video_io.read_video(info.path / CAM1_FILE, indices)
     f2, _ = video_io.read_video(info.path / CAM2_FILE, indices)
     return f1, f2
+
+
+def resize_episode(src: str | os.PathLike, dst: str | os.PathLike, width: int, height: int,
+                   overwrite: bool = False) -> Path:
+    """Write a copy of episode ``src`` at ``dst`` with both videos put through the paper's
+    preprocessing (centre crop to ``width:height``, ``cv2.INTER_AREA`` resize) and the rig's
+    intrinsics changed to match (:meth:`StereoRig.crop_resize`); meta and tool poses are kept
+    (the camera poses do not change). The clip pipeline at ``width x height`` then sees the same
+    frames as from ``src``, up to the second video encoding -- a training set that is 3-4x
+    smaller where it must travel. Undistortion is not folded in: a rig with lens distortion is
+    refused. The copy is written atomically (:func:`write_episode`)."""
+    from .clips import crop_resize_frames
+
+    ep = read_episode(src)
+    rig = ep.rig
+    if any(np.any(np.abs(np.asarray(d, np.float64)) > 0) for d in (rig.dist1, rig.dist2)):
+        raise ValueError(f"{src}: resize_episode keeps no lens distortion model; the rig has distortion "
+                         "(undistort the videos first)")
+    w0, h0 = ep.info.size
+    if width > w0 or height > h0:
+        raise ValueError(f"{src}: resize_episode only shrinks: {w0}x{h0} -> {width}x{height}")
+    meta = ep.meta
+    kw = {} if meta is None else dict(task=meta.task, objects=meta.objects, seed=meta.seed, success=meta.success,
+                                      extra=meta.extra)
+    return write_episode(dst, crop_resize_frames(ep.frames1, width, height), crop_resize_frames(ep.frames2, width, height),
+                         rig.crop_resize(width, height), fps=ep.info.fps, tool_poses=ep.tool_poses, overwrite=overwrite,
+                         **kw)
 
 
 # ---------------------------------------------------------------- listing

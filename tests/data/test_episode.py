@@ -307,3 +307,33 @@ def test_list_episodes_and_overwrite(make_episode, tmp_path):
     assert e.meta.seed == 42 and e.meta.n_frames == 7 and e.tool_poses is None
     assert not (a / "tool_poses.npz").exists()
     assert sorted(p.name for p in root.iterdir()) == ["ep_a", "ep_b", "ep_c", "ep_d.tmp-xyz", "notes.txt"]
+
+
+def test_resize_episode_is_the_clip_preprocessing(make_episode, tmp_path):
+    from dreamitate_jax.data.clips import crop_resize_frames
+
+    src, f1, f2, rig, poses = make_episode(n=8, width=128, height=72, extra={"note": "x"})
+    dst = ep.resize_episode(src, tmp_path / "small", 48, 28)
+    a, b = ep.read_episode(src), ep.read_episode(dst)
+    assert b.info.size == (48, 28) and b.info.n_frames == 8 and b.info.fps == a.info.fps
+    # the intrinsics are the paper's crop/resize of the source's; camera poses unchanged
+    want = rig.crop_resize(48, 28)
+    for got, exp in ((b.rig.cam1, want.cam1), (b.rig.cam2, want.cam2)):
+        np.testing.assert_allclose(got.K_np(), exp.K_np(), rtol=1e-12)
+    np.testing.assert_allclose(b.rig.T_world_cam1, rig.T_world_cam1, atol=1e-12)
+    # the frames are the crop/resize of the source's decoded frames, up to one more mp4 encoding
+    assert psnr(b.frames1, crop_resize_frames(a.frames1, 48, 28)) > 30
+    assert psnr(b.frames2, crop_resize_frames(a.frames2, 48, 28)) > 30
+    assert b.meta.to_dict() == a.meta.to_dict()
+    np.testing.assert_array_equal(b.tool_poses.T_world_tool, a.tool_poses.T_world_tool)
+    np.testing.assert_array_equal(b.tool_poses.T_cam1_tool, a.tool_poses.T_cam1_tool)
+    with pytest.raises(ValueError, match="only shrinks"):
+        ep.resize_episode(src, tmp_path / "big", 256, 144)
+    with pytest.raises(ValueError, match="exists|already"):
+        ep.resize_episode(src, dst, 48, 28)
+    # a rig with lens distortion is refused, and nothing is left behind
+    d_rig = rig.replace(dist1=np.asarray([0.1, 0, 0, 0, 0], np.float64))
+    d_src = ep.write_episode(tmp_path / "dist", f1, f2, d_rig, fps=12.0, task="push_shape")
+    with pytest.raises(ValueError, match="distortion"):
+        ep.resize_episode(d_src, tmp_path / "dist_small", 48, 28)
+    assert not (tmp_path / "dist_small").exists()
