@@ -59,6 +59,8 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--ema-decay", type=float, default=0.999)
     p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
+    p.add_argument("--vae-pack", default=None, help="a trained VAE pack to freeze (skips the VAE stage; e.g. one "
+                                                   "brought back from an earlier GPU call)")
     p.add_argument("--export", default=None, help="model pack to write at the end (default OUT/pack)")
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
@@ -88,7 +90,9 @@ def main(argv=None) -> int:
     print(f"{len(episodes)} training episodes in {a.data}; device {jax.devices()[0].device_kind}", flush=True)
     cache = a.cache_dir or str(out / "clip_cache")
 
-    vae_dir = out / "vae"
+    vae_dir = out / "vae" if a.vae_pack is None else Path(a.vae_pack)
+    if a.vae_pack is not None and not MP.is_pack(vae_dir):
+        raise ValueError(f"--vae-pack: {vae_dir} is not a model pack")
     if a.stage == "unet" and not MP.is_pack(vae_dir):
         raise ValueError(f"--stage unet: no trained VAE at {vae_dir} (run --stage vae first)")
     if a.stage != "unet" and not MP.is_pack(vae_dir):
