@@ -24,6 +24,7 @@ Pure core: :func:`vae_loss`, :func:`make_vae_step` (jitted, donating), :func:`la
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 from typing import Any, Callable, Iterable
 
@@ -35,8 +36,8 @@ import optax
 
 from . import vae as vae_lib
 
-__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "latent_scale",
-           "train_vae"]
+__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias",
+           "latent_scale", "train_vae"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +52,7 @@ class VAETrainConfig:
     b2: float = 0.9
     decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
     max_frames: int | None = None  # train on the first frames of each clip only (cheaper; CPU)
+    init_output_mean: bool = True  # from scratch: start the decoder's output at the data's mean colour
 
     def __post_init__(self):
         if self.lr <= 0 or self.steps < 1 or self.warmup_steps < 0:
@@ -116,6 +118,23 @@ def make_vae_step(vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig = VAETrainConfig(
     return jax.jit(step, donate_argnums=(0,)) if jit else step
 
 
+def center_output_bias(params, vcfg: vae_lib.VAEConfig, frames, decode_chunk: int | None = None):
+    """Data-dependent init: shift the decoder's last bias (``time_conv_out``, nothing follows it)
+    so that the mean colour it decodes from ``frames (B, T, H, W, 3)``' posterior means equals
+    their mean colour. From scratch, the early steps otherwise go to moving the output's
+    brightness: on a black table (-0.9 in [-1, 1]), 25 steps at lr 1e-3 gave 14.4 dB from one
+    random init and 7.0 dB from another. Returns new params (the input is not modified)."""
+    x = _to_unit(frames)
+    b, t = x.shape[:2]
+    mean, _ = vae_lib.encode(params, vcfg, x.reshape((b * t,) + x.shape[2:]))
+    xh = vae_lib.decode(params, vcfg, mean.reshape((b, t) + mean.shape[1:]), chunk=decode_chunk)
+    shift = jnp.mean(x, axis=(0, 1, 2, 3)) - jnp.mean(xh.astype(jnp.float32), axis=(0, 1, 2, 3))
+    dec = dict(params["decoder"])
+    dec["time_conv_out"] = dict(dec["time_conv_out"], bias=dec["time_conv_out"]["bias"] + shift.astype(
+        dec["time_conv_out"]["bias"].dtype))
+    return dict(params, decoder=dec)
+
+
 def latent_scale(params, vcfg: vae_lib.VAEConfig, frames_batches: Iterable) -> float:
     """``1 / std`` of the posterior means over the given batches of frames (B, T, H, W, 3)."""
     enc = jax.jit(lambda p, x: vae_lib.encode(p, vcfg, x)[0])
@@ -135,6 +154,12 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
     """Train on ``loader`` batches (``batch.arrays["frames"]``) for ``cfg.steps`` steps or until
     ``max_seconds``. Returns ``(params, VAEConfig with the fitted scaling_factor, history)``."""
     k_init, k_run = jax.random.split(key)
+    batches = iter(loader)
+    first = next(batches, None)
+    if params is None and first is not None and cfg.init_output_mean:
+        fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
+        p0 = vae_lib.init_params(vcfg, k_init, image_hw=(2 * vcfg.downsample_factor,) * 2, frames=1)
+        params = jax.jit(center_output_bias, static_argnums=(1, 3))(p0, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
     state = init_vae_state(vcfg, k_init, cfg, params)
     step_fn = make_vae_step(vcfg, cfg)
     t0 = time.time()
@@ -147,7 +172,7 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
         hist.append(m)
         log("vae step {step} loss={loss:.4f} l1={l1:.4f} psnr={psnr:.2f} kl={kl:.1f} ({seconds:.0f} s)".format(**m))
 
-    for i, batch in enumerate(loader):
+    for i, batch in enumerate(itertools.chain([first] if first is not None else [], batches)):
         if i >= cfg.steps or (max_seconds is not None and time.time() - t0 > max_seconds):
             break
         fr = batch.arrays["frames"]

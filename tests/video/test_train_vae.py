@@ -91,3 +91,25 @@ def test_adam_moments_are_configurable_and_checked():
     g = {"w": jnp.asarray([2.0, -0.5, 1e-3])}
     upd, _ = tx.update(g, tx.init(p), p)
     np.testing.assert_allclose(np.asarray(upd["w"]), -1e-2 * np.sign(np.asarray(g["w"])), rtol=1e-4)
+
+
+def test_center_output_bias_starts_the_decoder_at_the_data_mean_colour():
+    params = init_params(VCFG, jax.random.PRNGKey(1), image_hw=(4, 4), frames=1)
+    fr = _clip(2) // 8  # a dark clip, as the black table is
+    x = fr.astype(np.float64) / 127.5 - 1.0
+
+    def decoded_mean(p):
+        mean, _ = encode(p, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:]), jnp.float32))
+        y = V.decode(p, VCFG, mean.reshape((2, 4) + mean.shape[1:]), chunk=2)
+        return np.asarray(y, np.float64).mean(axis=(0, 1, 2, 3))
+
+    before = decoded_mean(params)
+    p2 = TV.center_output_bias(params, VCFG, fr, decode_chunk=2)
+    np.testing.assert_allclose(decoded_mean(p2), x.mean(axis=(0, 1, 2, 3)), atol=1e-5)
+    assert np.max(np.abs(before - x.mean(axis=(0, 1, 2, 3)))) > 0.1  # it had something to fix
+    # only that bias changed, and the input params are untouched
+    flat = lambda p: {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(p)[0]}
+    a, b = flat(params), flat(p2)
+    changed = [k for k in a if not np.array_equal(a[k], b[k])]
+    assert len(changed) == 1 and "time_conv_out" in changed[0] and "bias" in changed[0]
+    np.testing.assert_allclose(b[changed[0]] - a[changed[0]], x.mean(axis=(0, 1, 2, 3)) - before, atol=1e-5)
