@@ -49,12 +49,12 @@ def main(argv=None) -> int:
     p.add_argument("--vae-steps", type=int, default=4000)
     p.add_argument("--vae-seconds", type=float, default=None, help="wall-clock budget of the VAE stage")
     p.add_argument("--vae-batch", type=int, default=8)
-    # from scratch in a few thousand steps: lr 1e-3, Adam (0.9, 0.99) (session 8's 2e-4 / (0.5, 0.9),
+    # from scratch in a few thousand steps: lr 1e-3, Adam (0.9, 0.99), 20-step warm-up (session 8's 2e-4 / (0.5, 0.9),
     # LDM's fine-tuning setting, reached 13.9 dB in 441 GPU steps; experiments/RESULTS.md)
     p.add_argument("--vae-lr", type=float, default=1e-3)
     p.add_argument("--vae-b1", type=float, default=0.9, help="Adam b1 of the VAE stage")
     p.add_argument("--vae-b2", type=float, default=0.99, help="Adam b2 of the VAE stage")
-    p.add_argument("--vae-warmup", type=int, default=50, help="VAE learning-rate warm-up steps")
+    p.add_argument("--vae-warmup", type=int, default=20, help="VAE learning-rate warm-up steps")
     p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
     p.add_argument("--unet-seconds", type=float, default=None, help="wall-clock budget of this run's UNet stage")
     p.add_argument("--total-seconds", type=float, default=None,
