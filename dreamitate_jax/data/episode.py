@@ -608,11 +608,11 @@ def resize_episode(src: str | os.PathLike, dst: str | os.PathLike, width: int, h
     frames as from ``src``, up to the second video encoding -- a training set that is 3-4x
     smaller where it must travel. Undistortion is not folded in: a rig with lens distortion is
     refused. The copy is written atomically (:func:`write_episode`)."""
-    from .clips import crop_resize_frames
+    from .clips import _has_distortion, crop_resize_frames
 
     ep = read_episode(src)
     rig = ep.rig
-    if any(np.any(np.abs(np.asarray(d, np.float64)) > 0) for d in (rig.dist1, rig.dist2)):
+    if _has_distortion(rig.dist1) or _has_distortion(rig.dist2):
         raise ValueError(f"{src}: resize_episode keeps no lens distortion model; the rig has distortion "
                          "(undistort the videos first)")
     w0, h0 = ep.info.size

@@ -156,11 +156,11 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
     k_init, k_run = jax.random.split(key)
     batches = iter(loader)
     first = next(batches, None)
-    if params is None and first is not None and cfg.init_output_mean:
-        fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
-        p0 = vae_lib.init_params(vcfg, k_init, image_hw=(2 * vcfg.downsample_factor,) * 2, frames=1)
-        params = jax.jit(center_output_bias, static_argnums=(1, 3))(p0, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
     state = init_vae_state(vcfg, k_init, cfg, params)
+    if params is None and first is not None and cfg.init_output_mean:  # from scratch: data-dependent init
+        fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
+        p0 = jax.jit(center_output_bias, static_argnums=(1, 3))(state.params, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
+        state = init_vae_state(vcfg, k_init, cfg, p0)
     step_fn = make_vae_step(vcfg, cfg)
     t0 = time.time()
     hist, held = [], []

@@ -327,6 +327,16 @@ def test_resize_episode_is_the_clip_preprocessing(make_episode, tmp_path):
     assert b.meta.to_dict() == a.meta.to_dict()
     np.testing.assert_array_equal(b.tool_poses.T_world_tool, a.tool_poses.T_world_tool)
     np.testing.assert_array_equal(b.tool_poses.T_cam1_tool, a.tool_poses.T_cam1_tool)
+    # independent reference: an exact 2x shrink (same aspect, no crop) is cv2's INTER_AREA, with
+    # fx/2 and the pixel-centre shift (c + 0.5) / 2 - 0.5 (the cv2 grid)
+    src2, _, _, rig2, _ = make_episode(name="ep2", n=4, width=96, height=56)
+    c = ep.read_episode(ep.resize_episode(src2, tmp_path / "half", 48, 28))
+    a2 = ep.read_episode(src2)
+    ref = np.stack([cv2.resize(f, (48, 28), interpolation=cv2.INTER_AREA) for f in a2.frames1])
+    assert psnr(c.frames1, ref) > 30
+    k0, k1 = rig2.cam1, c.rig.cam1
+    np.testing.assert_allclose([k1.fx, k1.fy, k1.cx, k1.cy],
+                               [k0.fx / 2, k0.fy / 2, (k0.cx + 0.5) / 2 - 0.5, (k0.cy + 0.5) / 2 - 0.5], rtol=1e-12)
     with pytest.raises(ValueError, match="only shrinks"):
         ep.resize_episode(src, tmp_path / "big", 256, 144)
     with pytest.raises(ValueError, match="exists|already"):
