@@ -5,7 +5,12 @@ Two stages, each resumable, in one run folder:
 1. **VAE** (``OUT/vae``, a model pack holding only the VAE): the small KL-f8 VAE with SVD's
    temporal decoder, trained from scratch on the packed training clips
    (:mod:`dreamitate_jax.video.train_vae`), then frozen; its latent scale is fitted so the
-   UNet sees unit-variance latents. Skipped when ``OUT/vae`` exists.
+   UNet sees unit-variance latents. Checkpointed in ``OUT/vae_ckpt`` (every
+   ``--vae-checkpoint-every`` steps / ``--vae-checkpoint-seconds``, at its budget and on
+   SIGINT) and resumed exactly from there; the folder is small (params + Adam state, ~13 MB
+   for the small config) and device-independent, so a VAE begun on one machine continues on
+   another. Skipped when ``OUT/vae`` exists, except under ``--stage vae``, which continues
+   the checkpoint to ``--vae-steps`` and rewrites the pack.
 2. **UNet + image encoder** through ``dreamitate train-video --config small`` (the same code
    path as the paper-size fine-tuning: orbax checkpoints in ``OUT/unet``, exact resume when
    rerun with the same ``--out``), with the VAE of stage 1 frozen; at the end the weights
@@ -55,6 +60,8 @@ def main(argv=None) -> int:
     p.add_argument("--vae-b1", type=float, default=0.9, help="Adam b1 of the VAE stage")
     p.add_argument("--vae-b2", type=float, default=0.99, help="Adam b2 of the VAE stage")
     p.add_argument("--vae-warmup", type=int, default=20, help="VAE learning-rate warm-up steps")
+    p.add_argument("--vae-checkpoint-every", type=int, default=500, help="VAE checkpoint every N steps")
+    p.add_argument("--vae-checkpoint-seconds", type=float, default=300.0, help="... and every N seconds")
     p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
     p.add_argument("--unet-seconds", type=float, default=None, help="wall-clock budget of this run's UNet stage")
     p.add_argument("--total-seconds", type=float, default=None,
@@ -88,6 +95,7 @@ def main(argv=None) -> int:
     from dreamitate_jax.video import modelpack as MP
     from dreamitate_jax.video import train_cli
     from dreamitate_jax.video import train_vae as TV
+    from dreamitate_jax.video.checkpoint import Checkpointer
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -97,11 +105,16 @@ def main(argv=None) -> int:
     cache = a.cache_dir or str(out / "clip_cache")
 
     vae_dir = out / "vae" if a.vae_pack is None else Path(a.vae_pack)
+    vae_ckpt_dir = out / "vae_ckpt"
     if a.vae_pack is not None and not MP.is_pack(vae_dir):
         raise ValueError(f"--vae-pack: {vae_dir} is not a model pack")
     if a.stage == "unet" and not MP.is_pack(vae_dir):
         raise ValueError(f"--stage unet: no trained VAE at {vae_dir} (run --stage vae first)")
-    if a.stage != "unet" and not MP.is_pack(vae_dir):
+    # the VAE stage runs when there is no VAE pack yet, and under --stage vae also to continue a
+    # checkpointed VAE (the pack is then rewritten; a UNet trained on the old one is not redone)
+    run_vae = a.vae_pack is None and a.stage != "unet" and (
+        not MP.is_pack(vae_dir) or (a.stage == "vae" and vae_ckpt_dir.is_dir()))
+    if run_vae:
         t0 = time.time()
         pcfg = train_cli.model_config(a.config, a.width, a.height)
         vae_seconds = a.vae_seconds
@@ -117,21 +130,33 @@ def main(argv=None) -> int:
             vae_seconds = deadline - time.time() if vae_seconds is None else min(vae_seconds, deadline - time.time())
         vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk,
                                  max_frames=a.vae_frames, b1=a.vae_b1, b2=a.vae_b2, warmup_steps=a.vae_warmup)
+        ckpt = Checkpointer(vae_ckpt_dir, every=a.vae_checkpoint_every, keep=2, async_save=False)
+        start = ckpt.latest_step() or 0
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
-                            spec=spec, max_steps=a.vae_steps, workers=a.workers, prefetch=4, cache_dir=cache)
+                            spec=spec, start_step=start, max_steps=max(a.vae_steps, start), workers=a.workers,
+                            prefetch=4, cache_dir=cache)
         try:
+            # the latent scale is fitted on the batches of steps 0-3, wherever this run resumed
+            scale_batches = (loader.make_batch(k).arrays["frames"] for k in range(4))
             vparams, vae_cfg, hist = TV.train_vae(loader, pcfg.vae, vcfg, jax.random.PRNGKey(a.seed + 17),
-                                                  max_seconds=vae_seconds, log_every=min(a.log_every, 50))
+                                                  max_seconds=vae_seconds, log_every=min(a.log_every, 50),
+                                                  checkpointer=ckpt, checkpoint_seconds=a.vae_checkpoint_seconds,
+                                                  scale_batches=scale_batches)
         finally:
             loader.close()
+            ckpt.close()
         pcfg = pcfg.__class__(pcfg.unet, vae_cfg, pcfg.embedder, pcfg.num_frames, pcfg.split, pcfg.decode_chunk,
                               pcfg.sigma_min, pcfg.sigma_max, pcfg.rho)
         last = hist[-1] if hist else {}
         MP.save_pack(vae_dir, pcfg, {"vae": vparams}, dtype="float32",
-                     info=dict(task="push_shape", width=a.width, height=a.height, vae_steps=last.get("step"),
+                     info=dict(task="push_shape", width=a.width, height=a.height, vae_steps=last.get("step", start),
                                vae_psnr=last.get("psnr"), vae_l1=last.get("l1"), scaling_factor=vae_cfg.scaling_factor))
-        print(f"VAE: {last.get('step')} steps in {time.time() - t0:.0f} s, PSNR {last.get('psnr', float('nan')):.2f} dB, "
-              f"latent scale {vae_cfg.scaling_factor:.4f} -> {vae_dir}", flush=True)
+        print(f"VAE: steps {start}-{last.get('step', start)} in {time.time() - t0:.0f} s "
+              f"({last.get('stopped', 'steps')}), PSNR {last.get('psnr', float('nan')):.2f} dB, "
+              f"latent scale {vae_cfg.scaling_factor:.4f} -> {vae_dir} (checkpoint {vae_ckpt_dir})", flush=True)
+        if last.get("stopped") == "sigint":
+            print("VAE: interrupted; rerun with the same --out to continue", flush=True)
+            return 130
     else:
         print(f"VAE: using {vae_dir}", flush=True)
 

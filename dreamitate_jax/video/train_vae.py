@@ -25,6 +25,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
+import signal
+import threading
 import time
 from typing import Any, Callable, Iterable
 
@@ -37,7 +40,7 @@ import optax
 from . import vae as vae_lib
 
 __all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias",
-           "latent_scale", "train_vae"]
+           "latent_scale", "vae_checkpoint_config", "train_vae"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,22 +152,83 @@ def latent_scale(params, vcfg: vae_lib.VAEConfig, frames_batches: Iterable) -> f
     return float(1.0 / np.sqrt(max(var, 1e-12)))
 
 
+def vae_checkpoint_config(vcfg: vae_lib.VAEConfig) -> dict:
+    """What a VAE checkpoint must agree on to be resumed: the model (its config but the latent
+    scale, which is fitted after training). The training settings may change between runs
+    (more steps, another lr, other frames); the run is then no longer the uninterrupted one."""
+    model = {k: v for k, v in dataclasses.asdict(vcfg).items() if k != "scaling_factor"}
+    return {"pipeline": json.loads(json.dumps({"vae": model}, default=str))}
+
+
+class _StopOnSigint:
+    """While active (main thread only), the first SIGINT sets ``self.stop`` instead of raising, so
+    the loop ends between steps (nothing donated is lost) and saves; a second one raises."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.getsignal(signal.SIGINT)
+
+            def handler(signum, frame):
+                if self.stop:
+                    raise KeyboardInterrupt
+                self.stop = True
+
+            signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
 def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_seconds: float | None = None,
-              log: Callable[[str], None] = print, log_every: int = 50, params=None):
-    """Train on ``loader`` batches (``batch.arrays["frames"]``) for ``cfg.steps`` steps or until
-    ``max_seconds``. Returns ``(params, VAEConfig with the fitted scaling_factor, history)``."""
+              log: Callable[[str], None] = print, log_every: int = 50, params=None, checkpointer=None,
+              checkpoint_seconds: float | None = None, scale_batches: Iterable | None = None):
+    """Train on ``loader`` batches (``batch.arrays["frames"]``) until step ``cfg.steps`` or
+    ``max_seconds`` (or a SIGINT: the loop stops between steps). Returns ``(params, VAEConfig with
+    the fitted scaling_factor, history)``; the history's last entry has ``stopped`` = "steps",
+    "seconds", "sigint" or "data".
+
+    ``checkpointer`` (a :class:`.checkpoint.Checkpointer`): the whole :class:`VAEState` is saved
+    every ``checkpointer.every`` steps, every ``checkpoint_seconds`` and when the loop ends; if it
+    holds a checkpoint, training resumes from its latest, exactly (the step's key is
+    ``fold_in(key, step)`` and one batch is one step) provided ``loader`` starts at that step
+    (``ClipLoader(start_step=...)``; a loader with ``next_step`` is checked). A checkpoint of
+    another model is refused (:func:`vae_checkpoint_config`).
+
+    ``scale_batches``: the frames batches the latent scale is fitted on (default: this call's
+    first four batches; pass fixed ones, e.g. ``loader.make_batch(k)`` for k < 4, to make it
+    independent of where a run resumed)."""
     k_init, k_run = jax.random.split(key)
+    start = 0
+    state = None
+    ck_cfg = vae_checkpoint_config(vcfg)
+    if checkpointer is not None and checkpointer.latest_step() is not None:
+        template = jax.eval_shape(lambda k: init_vae_state(vcfg, k, cfg, params), k_init)
+        state, meta = checkpointer.restore(template, check_config=ck_cfg)
+        start = int(meta["step"])
+        got = getattr(loader, "next_step", start)
+        if got != start:
+            raise ValueError(f"train_vae: the checkpoint is at step {start} but the loader starts at step {got}; "
+                             f"build it with start_step={start}")
+        log(f"vae: resumed from {checkpointer.directory}/{start}")
     batches = iter(loader)
-    first = next(batches, None)
-    state = init_vae_state(vcfg, k_init, cfg, params)
-    if params is None and first is not None and cfg.init_output_mean:  # from scratch: data-dependent init
-        fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
-        p0 = jax.jit(center_output_bias, static_argnums=(1, 3))(state.params, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
-        state = init_vae_state(vcfg, k_init, cfg, p0)
+    first = next(batches, None) if start < cfg.steps else None
+    if state is None:
+        state = init_vae_state(vcfg, k_init, cfg, params)
+        if params is None and first is not None and cfg.init_output_mean:  # from scratch: data-dependent init
+            fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
+            p0 = jax.jit(center_output_bias, static_argnums=(1, 3))(state.params, vcfg, jnp.asarray(fr0),
+                                                                    cfg.decode_chunk)
+            state = init_vae_state(vcfg, k_init, cfg, p0)
     step_fn = make_vae_step(vcfg, cfg)
-    t0 = time.time()
+    t0 = t_saved = time.time()
     hist, held = [], []
-    m, n_done = None, 0
+    m, step, saved = None, start, start if checkpointer is not None and start else None
 
     def record(m, step):
         m = {k: float(v) for k, v in jax.device_get(m).items()}
@@ -172,22 +236,55 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
         hist.append(m)
         log("vae step {step} loss={loss:.4f} l1={l1:.4f} psnr={psnr:.2f} kl={kl:.1f} ({seconds:.0f} s)".format(**m))
 
-    for i, batch in enumerate(itertools.chain([first] if first is not None else [], batches)):
-        if i >= cfg.steps or (max_seconds is not None and time.time() - t0 > max_seconds):
-            break
-        fr = batch.arrays["frames"]
-        if cfg.max_frames is not None:
-            fr = fr[:, : cfg.max_frames]
-        if len(held) < 4:
-            held.append(np.asarray(fr))
-        state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, i))
-        n_done = i + 1
-        if n_done % log_every == 0:
-            record(m, n_done)
-    if m is not None and (not hist or hist[-1]["step"] != n_done):  # the last step is always in the history
-        record(m, n_done)
+    def save():
+        nonlocal saved, t_saved
+        if checkpointer is not None and saved != step:
+            checkpointer.save(step, state, loader_step=step, config=ck_cfg)
+            saved, t_saved = step, time.time()
+
+    stopped = "data"
+    with _StopOnSigint() as sig:
+        for batch in itertools.chain([first] if first is not None else [], batches):
+            if step >= cfg.steps:
+                stopped = "steps"
+                break
+            if max_seconds is not None and time.time() - t0 > max_seconds:
+                stopped = "seconds"
+                break
+            if sig.stop:
+                stopped = "sigint"
+                break
+            fr = batch.arrays["frames"]
+            if cfg.max_frames is not None:
+                fr = fr[:, : cfg.max_frames]
+            if len(held) < 4:
+                held.append(np.asarray(fr))
+            state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, step))
+            step += 1
+            if step % log_every == 0:
+                record(m, step)
+            if checkpointer is not None and (step % checkpointer.every == 0 or (
+                    checkpoint_seconds is not None and time.time() - t_saved > checkpoint_seconds)):
+                save()
+        else:
+            stopped = "steps" if step >= cfg.steps else stopped
+        if m is not None and (not hist or hist[-1]["step"] != step):  # the last step is always in the history
+            record(m, step)
+        save()
+        if checkpointer is not None:
+            checkpointer.wait()
+    if stopped == "sigint":
+        log(f"vae: SIGINT, stopped at step {step}" + (" (checkpoint saved)" if checkpointer is not None else ""))
+    if hist:
+        hist[-1]["stopped"] = stopped
     params = jax.device_get(state.params)
     if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
         raise FloatingPointError("train_vae: non-finite params after training (lower lr?)")
+    if scale_batches is not None:
+        held = [np.asarray(fr)[:, : cfg.max_frames] if cfg.max_frames is not None else np.asarray(fr)
+                for fr in scale_batches]
+    if not held:
+        raise ValueError("train_vae: no frames to fit the latent scale on (no training step ran and no "
+                         "scale_batches were given)")
     scale = latent_scale(params, vcfg, held)
     return params, dataclasses.replace(vcfg, scaling_factor=scale), hist

@@ -113,3 +113,83 @@ def test_center_output_bias_starts_the_decoder_at_the_data_mean_colour():
     changed = [k for k in a if not np.array_equal(a[k], b[k])]
     assert len(changed) == 1 and "time_conv_out" in changed[0] and "bias" in changed[0]
     np.testing.assert_allclose(b[changed[0]] - a[changed[0]], x.mean(axis=(0, 1, 2, 3)) - before, atol=1e-5)
+
+
+class _Batches:
+    """A loader that is a pure function of the step (as ClipLoader is), started at ``start_step``."""
+
+    def __init__(self, start_step=0, max_steps=8):
+        from types import SimpleNamespace
+
+        self.next_step, self._max = start_step, max_steps
+        self._ns = SimpleNamespace
+
+    def make_batch(self, k):
+        return self._ns(arrays={"frames": _clip(k)})
+
+    def __iter__(self):
+        while self.next_step < self._max:
+            self.next_step += 1
+            yield self.make_batch(self.next_step - 1)
+
+
+def test_train_vae_resumes_exactly_and_refuses_a_mismatch(tmp_path):
+    """A run stopped at step 3 (its budget) and resumed to step 6 from its checkpoint ends with the
+    params, optimiser state and latent scale of an uninterrupted 6-step run; a loader started at
+    the wrong step, and a checkpoint of another model, are refused."""
+    import pytest
+
+    from dreamitate_jax.video.checkpoint import Checkpointer
+
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=2, steps=6, decode_chunk=2)
+    key = jax.random.PRNGKey(5)
+    fixed = [_clip(k) for k in range(2)]
+    p_ref, v_ref, h_ref = TV.train_vae(_Batches(), VCFG, cfg, key, log=lambda s: None, log_every=1,
+                                       scale_batches=fixed)
+    assert h_ref[-1]["stopped"] == "steps" and h_ref[-1]["step"] == 6
+
+    with Checkpointer(tmp_path / "ck", every=100, keep=2, async_save=False) as ck:
+        _, _, h1 = TV.train_vae(_Batches(), VCFG, dataclasses_replace(cfg, steps=3), key, log=lambda s: None,
+                                checkpointer=ck, scale_batches=fixed)
+        assert h1[-1]["stopped"] == "steps" and ck.all_steps() == [3]  # saved when the loop ended
+        with pytest.raises(ValueError, match="start_step=3"):
+            TV.train_vae(_Batches(0), VCFG, cfg, key, checkpointer=ck, log=lambda s: None)
+        logs = []
+        p2, v2, h2 = TV.train_vae(_Batches(3), VCFG, cfg, key, log=logs.append, log_every=1, checkpointer=ck,
+                                  scale_batches=fixed)
+        assert any("resumed" in s for s in logs) and [h["step"] for h in h2] == [4, 5, 6]
+        assert ck.all_steps() == [3, 6]
+    flat = lambda p: [np.asarray(x) for x in jax.tree_util.tree_leaves(p)]
+    for a, b in zip(flat(p_ref), flat(p2), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert v2.scaling_factor == v_ref.scaling_factor
+    np.testing.assert_allclose(h2[-1]["loss"], h_ref[-1]["loss"], rtol=0)
+    with Checkpointer(tmp_path / "ck", every=100, keep=2, async_save=False) as ck:
+        with pytest.raises(ValueError, match="different model"):
+            TV.train_vae(_Batches(6), dataclasses_replace(VCFG, latent_channels=8), cfg, key, checkpointer=ck)
+
+
+def test_train_vae_stops_between_steps_on_sigint_and_saves(tmp_path):
+    """``timeout -s INT`` (how a GPU call is bounded) ends the loop after the step in flight,
+    with a checkpoint of that step; a later run resumes from it."""
+    import signal
+
+    from dreamitate_jax.video.checkpoint import Checkpointer
+
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=1, steps=8, decode_chunk=2)
+
+    def log(line):
+        if line.startswith("vae step 2 "):
+            signal.raise_signal(signal.SIGINT)
+
+    with Checkpointer(tmp_path / "ck", every=100, keep=2, async_save=False) as ck:
+        _, _, hist = TV.train_vae(_Batches(), VCFG, cfg, jax.random.PRNGKey(0), log=log, log_every=1,
+                                  checkpointer=ck)
+        assert hist[-1]["stopped"] == "sigint" and hist[-1]["step"] == 2 and ck.all_steps() == [2]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
