@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     p.add_argument("--vae-b1", type=float, default=0.9, help="Adam b1 of the VAE stage")
     p.add_argument("--vae-b2", type=float, default=0.99, help="Adam b2 of the VAE stage")
     p.add_argument("--vae-warmup", type=int, default=20, help="VAE learning-rate warm-up steps")
+    p.add_argument("--vae-fg-weight", type=float, default=0.0,
+                   help="VAE reconstruction weight 1 + W * chroma per pixel (0: plain L1)")
     p.add_argument("--vae-checkpoint-every", type=int, default=500, help="VAE checkpoint every N steps")
     p.add_argument("--vae-checkpoint-seconds", type=float, default=300.0, help="... and every N seconds")
     p.add_argument("--steps", type=int, default=20000, help="UNet steps in total")
@@ -129,7 +131,8 @@ def main(argv=None) -> int:
         elif deadline is not None:
             vae_seconds = deadline - time.time() if vae_seconds is None else min(vae_seconds, deadline - time.time())
         vcfg = TV.VAETrainConfig(lr=a.vae_lr, steps=a.vae_steps, decode_chunk=pcfg.decode_chunk,
-                                 max_frames=a.vae_frames, b1=a.vae_b1, b2=a.vae_b2, warmup_steps=a.vae_warmup)
+                                 max_frames=a.vae_frames, b1=a.vae_b1, b2=a.vae_b2, warmup_steps=a.vae_warmup,
+                                 fg_weight=a.vae_fg_weight)
         ckpt = Checkpointer(vae_ckpt_dir, every=a.vae_checkpoint_every, keep=2, async_save=False)
         start = ckpt.latest_step() or 0
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,

@@ -10,6 +10,9 @@ the temporal decoder sees the view switch at frame 13 exactly as at generation t
     z ~ q(z | x) (reparameterised),  x_hat = decode(z, chunk)          (temporal decoder)
     loss = |x_hat - x|_1 + grad_weight * |grad x_hat - grad x|_1 + kl_weight * KL(q || N(0, I))
 
+(``fg_weight > 0``: both L1 terms are means weighted per pixel by ``1 + fg_weight * chroma(x)``,
+so the small colourful tool is not drowned by the dark table; see :func:`fg_chroma`)
+
 with ``grad`` the forward differences along H and W (an edge term: without an adversarial or
 perceptual loss, L1 alone blurs the thin tool outlines the tracker needs) and KL summed over
 latent elements and averaged over frames (LDM's convention; ``kl_weight`` 1e-6 as LDM's f8
@@ -39,7 +42,7 @@ import optax
 
 from . import vae as vae_lib
 
-__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias",
+__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias", "fg_chroma",
            "latent_scale", "vae_checkpoint_config", "train_vae"]
 
 
@@ -56,12 +59,16 @@ class VAETrainConfig:
     decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
     max_frames: int | None = None  # train on the first frames of each clip only (cheaper; CPU)
     init_output_mean: bool = True  # from scratch: start the decoder's output at the data's mean colour
+    # reconstruction weight 1 + fg_weight * chroma per pixel (:func:`fg_chroma`; 0 = plain L1): the
+    # tool is <1% of a 192x112 frame (~150 px) and colourful on a dark table; unweighted, the
+    # L1 spends >99% of its weight elsewhere and a young VAE drops it (experiments/RESULTS.md)
+    fg_weight: float = 0.0
 
     def __post_init__(self):
         if self.lr <= 0 or self.steps < 1 or self.warmup_steps < 0:
             raise ValueError(f"VAETrainConfig: lr > 0, steps >= 1, warmup_steps >= 0 required, got {self}")
-        if self.kl_weight < 0 or self.grad_weight < 0:
-            raise ValueError("VAETrainConfig: kl_weight and grad_weight must be >= 0")
+        if self.kl_weight < 0 or self.grad_weight < 0 or self.fg_weight < 0:
+            raise ValueError("VAETrainConfig: kl_weight, grad_weight and fg_weight must be >= 0")
         if not (0.0 <= self.b1 < 1.0 and 0.0 <= self.b2 < 1.0):
             raise ValueError(f"VAETrainConfig: Adam b1, b2 must lie in [0, 1), got {self.b1}, {self.b2}")
 
@@ -92,14 +99,29 @@ def vae_loss(params, vcfg: vae_lib.VAEConfig, frames, key, cfg: VAETrainConfig =
     mean, logvar = vae_lib.encode(params, vcfg, x.reshape((b * t,) + x.shape[2:]))
     z = vae_lib.posterior_sample(key, mean, logvar)
     xh = vae_lib.decode(params, vcfg, z.reshape((b, t) + z.shape[1:]), chunk=cfg.decode_chunk).astype(jnp.float32)
-    l1 = jnp.mean(jnp.abs(xh - x))
     dh = lambda a: a[:, :, 1:] - a[:, :, :-1]
     dw = lambda a: a[:, :, :, 1:] - a[:, :, :, :-1]
-    gl = 0.5 * (jnp.mean(jnp.abs(dh(xh) - dh(x))) + jnp.mean(jnp.abs(dw(xh) - dw(x))))
+    e = jnp.abs(xh - x)
+    eh, ew = jnp.abs(dh(xh) - dh(x)), jnp.abs(dw(xh) - dw(x))
+    l1 = jnp.mean(e)
+    gl = 0.5 * (jnp.mean(eh) + jnp.mean(ew))
+    if cfg.fg_weight > 0:  # colourful pixels (tool, object, hand) weigh more; each term a weighted mean
+        w = (1.0 + cfg.fg_weight * fg_chroma(x))[..., None]  # (B, T, H, W, 1)
+        wh, ww = jnp.maximum(w[:, :, 1:], w[:, :, :-1]), jnp.maximum(w[:, :, :, 1:], w[:, :, :, :-1])
+        wmean = lambda w, a: jnp.sum(w * a) / (jnp.sum(w) * a.shape[-1])
+        rec, rec_g = wmean(w, e), 0.5 * (wmean(wh, eh) + wmean(ww, ew))
+    else:
+        rec, rec_g = l1, gl
     kl = 0.5 * jnp.sum(mean ** 2 + jnp.exp(logvar) - 1.0 - logvar) / (b * t)
-    loss = l1 + cfg.grad_weight * gl + cfg.kl_weight * kl
+    loss = rec + cfg.grad_weight * rec_g + cfg.kl_weight * kl
     psnr = -10.0 * jnp.log10(jnp.mean(((xh - x) / 2.0) ** 2) + 1e-12)
-    return loss, {"loss": loss, "l1": l1, "grad_l1": gl, "kl": kl, "psnr": psnr}
+    return loss, {"loss": loss, "l1": l1, "grad_l1": gl, "kl": kl, "psnr": psnr, "l1_weighted": rec}
+
+
+def fg_chroma(x):
+    """Per-pixel chroma ``(max - min) / 2`` of RGB in [-1, 1], in [0, 1]: 0 on the grey / black
+    table, ~1 on a saturated tool colour. :func:`vae_loss`'s foreground weight."""
+    return (jnp.max(x, -1) - jnp.min(x, -1)) / 2.0
 
 
 def init_vae_state(vcfg: vae_lib.VAEConfig, key, cfg: VAETrainConfig = VAETrainConfig(), params=None) -> VAEState:

@@ -193,3 +193,32 @@ def dataclasses_replace(cfg, **kw):
     import dataclasses
 
     return dataclasses.replace(cfg, **kw)
+
+
+def test_foreground_weighted_loss_matches_numpy():
+    """``fg_weight``: the L1 and edge terms become means weighted by 1 + w * chroma (chroma =
+    (max - min) / 2 of RGB in [-1, 1]); recomputed here in numpy from the same posterior sample.
+    With w = 0 the loss is the plain one."""
+    params = init_params(VCFG, jax.random.PRNGKey(1), image_hw=(4, 4), frames=1)
+    fr = _clip(4)
+    key = jax.random.PRNGKey(2)
+    cfg = TV.VAETrainConfig(kl_weight=0.0, grad_weight=0.5, decode_chunk=None, fg_weight=9.0)
+    loss, m = vae_loss(params, VCFG, fr, key, cfg)
+    x = fr.astype(np.float64) / 127.5 - 1.0
+    mean, logvar = encode(params, VCFG, jnp.asarray(x.reshape((-1,) + x.shape[2:]), jnp.float32))
+    z = np.asarray(mean, np.float64) + np.exp(np.asarray(logvar, np.float64) / 2) * np.asarray(
+        jax.random.normal(key, mean.shape), np.float64)
+    xh = np.asarray(decode(params, VCFG, jnp.asarray(z.reshape((2, 4) + z.shape[1:]), jnp.float32)), np.float64)
+    w = 1.0 + 9.0 * (x.max(-1) - x.min(-1)) / 2.0  # (B, T, H, W)
+    assert w.max() > 5.0 and w.min() < 3.0  # the clip has colourful and grey pixels
+    e = np.abs(xh - x).sum(-1)  # per pixel, summed over channels
+    rec = (w * e).sum() / (3 * w.sum())
+    eh = np.abs(np.diff(xh, axis=2) - np.diff(x, axis=2)).sum(-1)
+    ew = np.abs(np.diff(xh, axis=3) - np.diff(x, axis=3)).sum(-1)
+    wh, ww = np.maximum(w[:, :, 1:], w[:, :, :-1]), np.maximum(w[:, :, :, 1:], w[:, :, :, :-1])
+    rec_g = 0.5 * ((wh * eh).sum() / (3 * wh.sum()) + (ww * ew).sum() / (3 * ww.sum()))
+    np.testing.assert_allclose(float(m["l1_weighted"]), rec, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), rec + 0.5 * rec_g, rtol=1e-4)
+    np.testing.assert_allclose(float(m["l1"]), np.abs(xh - x).mean(), rtol=1e-4)  # reported unweighted
+    loss0, m0 = vae_loss(params, VCFG, fr, key, TV.VAETrainConfig(kl_weight=0.0, grad_weight=0.5, decode_chunk=None))
+    np.testing.assert_allclose(float(loss0), float(m0["l1"]) + 0.5 * float(m0["grad_l1"]), rtol=1e-6)
