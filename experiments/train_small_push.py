@@ -60,7 +60,9 @@ def main(argv=None) -> int:
     p.add_argument("--vae-b1", type=float, default=0.9, help="Adam b1 of the VAE stage")
     p.add_argument("--vae-b2", type=float, default=0.99, help="Adam b2 of the VAE stage")
     p.add_argument("--vae-warmup", type=int, default=20, help="VAE learning-rate warm-up steps")
-    p.add_argument("--vae-fg-weight", type=float, default=0.0,
+    # 125 CPU steps from one checkpoint: held-out tool-mask IoU 0.165 with W = 20, 0.001 without
+    # (whole-frame PSNR 23.2 vs 22.8 dB; experiments/RESULTS.md)
+    p.add_argument("--vae-fg-weight", type=float, default=20.0,
                    help="VAE reconstruction weight 1 + W * chroma per pixel (0: plain L1)")
     p.add_argument("--vae-checkpoint-every", type=int, default=500, help="VAE checkpoint every N steps")
     p.add_argument("--vae-checkpoint-seconds", type=float, default=300.0, help="... and every N seconds")
@@ -82,7 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", choices=("small", "micro"), default="small",
                    help="small (GPU; the shipped model) or micro (trainable on a CPU)")
-    p.add_argument("--vae-frames", type=int, default=None, help="train the VAE on the first N frames of each clip")
+    p.add_argument("--vae-frames", type=int, default=None, help="train the VAE on N-frame windows of each clip")
     p.add_argument("--log-every", type=int, default=100)
     p.add_argument("--stage", choices=("all", "vae", "unet"), default="all", help="run only this stage")
     p.add_argument("--no-progress", action="store_true")

@@ -42,7 +42,7 @@ import optax
 
 from . import vae as vae_lib
 
-__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias", "fg_chroma",
+__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias", "fg_chroma", "frame_window",
            "latent_scale", "vae_checkpoint_config", "train_vae"]
 
 
@@ -57,7 +57,9 @@ class VAETrainConfig:
     b1: float = 0.5  # Adam moments (LDM's autoencoders use 0.5 / 0.9)
     b2: float = 0.9
     decode_chunk: int | None = 14  # the pipeline's decode_chunk: train the decoder as it is used
-    max_frames: int | None = None  # train on the first frames of each clip only (cheaper; CPU)
+    # train on a window of this many consecutive frames of each clip (cheaper; CPU), its start
+    # drawn per step from the step number (so a resumed run sees the same windows); None: all
+    max_frames: int | None = None
     init_output_mean: bool = True  # from scratch: start the decoder's output at the data's mean colour
     # reconstruction weight 1 + fg_weight * chroma per pixel (:func:`fg_chroma`; 0 = plain L1): the
     # tool is <1% of a 192x112 frame (~150 px) and colourful on a dark table; unweighted, the
@@ -116,6 +118,17 @@ def vae_loss(params, vcfg: vae_lib.VAEConfig, frames, key, cfg: VAETrainConfig =
     loss = rec + cfg.grad_weight * rec_g + cfg.kl_weight * kl
     psnr = -10.0 * jnp.log10(jnp.mean(((xh - x) / 2.0) ** 2) + 1e-12)
     return loss, {"loss": loss, "l1": l1, "grad_l1": gl, "kl": kl, "psnr": psnr, "l1_weighted": rec}
+
+
+def frame_window(frames, n: int | None, step: int):
+    """``frames (B, T, ...)[:, o : o + n]`` with the window start ``o`` in [0, T - n] drawn from
+    ``step`` alone (all of ``frames`` when ``n`` is None or >= T): a window anywhere in the packed
+    clip, so the VAE also sees the second view and the view switch, not only frames 0..n-1."""
+    t = frames.shape[1]
+    if n is None or n >= t:
+        return frames
+    o = int(np.random.default_rng([int(step), 0x7A3]).integers(0, t - n + 1))
+    return frames[:, o: o + n]
 
 
 def fg_chroma(x):
@@ -276,9 +289,7 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
             if sig.stop:
                 stopped = "sigint"
                 break
-            fr = batch.arrays["frames"]
-            if cfg.max_frames is not None:
-                fr = fr[:, : cfg.max_frames]
+            fr = frame_window(batch.arrays["frames"], cfg.max_frames, step)
             if len(held) < 4:
                 held.append(np.asarray(fr))
             state, m = step_fn(state, jnp.asarray(fr), jax.random.fold_in(k_run, step))

@@ -222,3 +222,17 @@ def test_foreground_weighted_loss_matches_numpy():
     np.testing.assert_allclose(float(m["l1"]), np.abs(xh - x).mean(), rtol=1e-4)  # reported unweighted
     loss0, m0 = vae_loss(params, VCFG, fr, key, TV.VAETrainConfig(kl_weight=0.0, grad_weight=0.5, decode_chunk=None))
     np.testing.assert_allclose(float(loss0), float(m0["l1"]) + 0.5 * float(m0["grad_l1"]), rtol=1e-6)
+
+
+def test_frame_window_covers_the_clip_and_depends_on_the_step_only():
+    fr = np.arange(2 * 25).reshape(2, 25)[..., None]
+    starts = set()
+    for step in range(200):
+        w = TV.frame_window(fr, 3, step)
+        assert w.shape == (2, 3, 1)
+        o = int(w[0, 0, 0])
+        np.testing.assert_array_equal(w[:, :, 0], fr[:, o:o + 3, 0])  # consecutive frames, same for the batch
+        np.testing.assert_array_equal(TV.frame_window(fr, 3, step), w)  # a pure function of the step
+        starts.add(o)
+    assert starts == set(range(23))  # every start 0..22 occurs (so frames past the view switch too)
+    assert TV.frame_window(fr, None, 5) is fr and TV.frame_window(fr, 25, 5) is fr
