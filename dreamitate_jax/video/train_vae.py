@@ -27,6 +27,7 @@ Pure core: :func:`vae_loss`, :func:`make_vae_step` (jitted, donating), :func:`la
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import signal
@@ -156,6 +157,18 @@ def make_vae_step(vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig = VAETrainConfig(
     return jax.jit(step, donate_argnums=(0,)) if jit else step
 
 
+@functools.lru_cache(maxsize=8)
+def _cached_step(vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig):
+    return make_vae_step(vcfg, cfg)
+
+
+def _step_for(vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig):
+    """One jitted step per (model, optimiser, loss) across :func:`train_vae` calls (a resumed or
+    repeated run in the same process compiles once); the fields the step does not read are
+    normalised out of the cache key."""
+    return _cached_step(vcfg, dataclasses.replace(cfg, steps=1, max_frames=None, init_output_mean=False))
+
+
 def center_output_bias(params, vcfg: vae_lib.VAEConfig, frames, decode_chunk: int | None = None):
     """Data-dependent init: shift the decoder's last bias (``time_conv_out``, nothing follows it)
     so that the mean colour it decodes from ``frames (B, T, H, W, 3)``' posterior means equals
@@ -173,13 +186,16 @@ def center_output_bias(params, vcfg: vae_lib.VAEConfig, frames, decode_chunk: in
     return dict(params, decoder=dec)
 
 
+_center_jit = jax.jit(center_output_bias, static_argnums=(1, 3))
+_encode_mean = jax.jit(lambda p, vcfg, x: vae_lib.encode(p, vcfg, x)[0], static_argnums=1)
+
+
 def latent_scale(params, vcfg: vae_lib.VAEConfig, frames_batches: Iterable) -> float:
     """``1 / std`` of the posterior means over the given batches of frames (B, T, H, W, 3)."""
-    enc = jax.jit(lambda p, x: vae_lib.encode(p, vcfg, x)[0])
     s1 = s2 = n = 0.0
     for fr in frames_batches:
         x = _to_unit(fr)
-        m = np.asarray(enc(params, x.reshape((-1,) + x.shape[2:])), np.float64)
+        m = np.asarray(_encode_mean(params, vcfg, x.reshape((-1,) + x.shape[2:])), np.float64)
         s1, s2, n = s1 + m.sum(), s2 + (m ** 2).sum(), n + m.size
     if n == 0:
         raise ValueError("latent_scale: no frames")
@@ -257,10 +273,9 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
         state = init_vae_state(vcfg, k_init, cfg, params)
         if params is None and first is not None and cfg.init_output_mean:  # from scratch: data-dependent init
             fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
-            p0 = jax.jit(center_output_bias, static_argnums=(1, 3))(state.params, vcfg, jnp.asarray(fr0),
-                                                                    cfg.decode_chunk)
+            p0 = _center_jit(state.params, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
             state = init_vae_state(vcfg, k_init, cfg, p0)
-    step_fn = make_vae_step(vcfg, cfg)
+    step_fn = _step_for(vcfg, cfg)
     t0 = t_saved = time.time()
     hist, held = [], []
     m, step, saved = None, start, start if checkpointer is not None and start else None

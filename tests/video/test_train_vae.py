@@ -69,7 +69,7 @@ def test_train_vae_history_ends_at_the_last_step():
     count and metrics: the last step is always in the history."""
     from types import SimpleNamespace
 
-    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=1, steps=3, decode_chunk=2)
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=2, steps=3, decode_chunk=2)
     batches = [SimpleNamespace(arrays={"frames": _clip(i)}) for i in range(5)]
     logs = []
     params, vcfg, hist = TV.train_vae(batches, VCFG, cfg, jax.random.PRNGKey(0), log=logs.append, log_every=50)
@@ -176,7 +176,7 @@ def test_train_vae_stops_between_steps_on_sigint_and_saves(tmp_path):
 
     from dreamitate_jax.video.checkpoint import Checkpointer
 
-    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=1, steps=8, decode_chunk=2)
+    cfg = TV.VAETrainConfig(lr=3e-3, warmup_steps=2, steps=8, decode_chunk=2)
 
     def log(line):
         if line.startswith("vae step 2 "):
