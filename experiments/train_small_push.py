@@ -82,8 +82,8 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", choices=("small", "micro"), default="small",
-                   help="small (GPU; the shipped model) or micro (trainable on a CPU)")
+    p.add_argument("--config", choices=("small", "micro", "tiny"), default="small",
+                   help="small (GPU; the shipped model), micro (trainable on a CPU) or tiny (tests)")
     p.add_argument("--vae-frames", type=int, default=None, help="train the VAE on N-frame windows of each clip")
     p.add_argument("--log-every", type=int, default=100)
     p.add_argument("--stage", choices=("all", "vae", "unet"), default="all", help="run only this stage")

@@ -25,7 +25,7 @@ def tsp():
 def test_vae_stage_continues_its_checkpoint_and_rewrites_the_pack(tmp_path, tsp, capsys):
     data = make_episodes(tmp_path / "data", n=2, w=32, h=18, frames=14)
     out = tmp_path / "run"
-    base = ["--data", str(data), "--out", str(out), "--config", "micro", "--width", "32", "--height", "16",
+    base = ["--data", str(data), "--out", str(out), "--config", "tiny", "--width", "32", "--height", "16",
             "--stage", "vae", "--vae-batch", "1", "--vae-frames", "2", "--workers", "1", "--log-every", "1",
             "--no-progress"]
     info = lambda: json.loads((out / "vae" / "pipeline.json").read_text())["info"]
