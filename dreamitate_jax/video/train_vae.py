@@ -43,8 +43,8 @@ import optax
 
 from . import vae as vae_lib
 
-__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "init_vae_state", "make_vae_step", "center_output_bias", "fg_chroma", "frame_window",
-           "latent_scale", "vae_checkpoint_config", "train_vae"]
+__all__ = ["VAETrainConfig", "VAEState", "vae_loss", "fg_chroma", "frame_window", "init_vae_state", "make_vae_step",
+           "center_output_bias", "latent_scale", "vae_checkpoint_config", "train_vae"]
 
 
 @dataclasses.dataclass(frozen=True)
