@@ -272,7 +272,7 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
     if state is None:
         state = init_vae_state(vcfg, k_init, cfg, params)
         if params is None and first is not None and cfg.init_output_mean:  # from scratch: data-dependent init
-            fr0 = first.arrays["frames"][:, : cfg.max_frames] if cfg.max_frames is not None else first.arrays["frames"]
+            fr0 = frame_window(first.arrays["frames"], cfg.max_frames, start)  # the frames step `start` trains on
             p0 = _center_jit(state.params, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
             state = init_vae_state(vcfg, k_init, cfg, p0)
     step_fn = _step_for(vcfg, cfg)
@@ -329,8 +329,7 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
     if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
         raise FloatingPointError("train_vae: non-finite params after training (lower lr?)")
     if scale_batches is not None:
-        held = [np.asarray(fr)[:, : cfg.max_frames] if cfg.max_frames is not None else np.asarray(fr)
-                for fr in scale_batches]
+        held = [frame_window(np.asarray(fr), cfg.max_frames, k) for k, fr in enumerate(scale_batches)]
     if not held:
         raise ValueError("train_vae: no frames to fit the latent scale on (no training step ran and no "
                          "scale_batches were given)")
