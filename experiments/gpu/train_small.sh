@@ -2,13 +2,24 @@
 # Train the small push-shape model on data/push_ov in one bounded GPU job (P5) and leave the
 # exported pack in $RUN/pack (plus a copy split into 15 MB parts: pack.tar.aa, ...).
 #   TOTAL=530 VAE_S=110 bash experiments/gpu/train_small.sh
+# VAE_FIRST=1 RUN=runs/vae_run: continue RUN/vae_ckpt for VAE_S s, then the UNet in what is left
+# COMMON: arguments of both calls (e.g. --config tiny); EXTRA: of the UNet call only
 cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 DATA=${DATA:-data/push_ov}
 echo "episodes: $(ls "$DATA" | wc -l)"
 RUN=${RUN:-/tmp/push_small}
+if [ -n "$VAE_FIRST" ]; then
+  # continue the VAE checkpoint carried in RUN/vae_ckpt for VAE_S seconds (rewrites RUN/vae), then
+  # train the UNet on it with what is left of TOTAL
+  timeout -s INT $(( ${VAE_S:-110} + 60 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
+    --stage vae --vae-seconds "${VAE_S:-110}" --vae-steps 100000 --no-progress --log-every 200 --workers 12 $COMMON \
+    2>&1 | tee "$OUT/train_vae.log" | tail -8
+  echo "vae rc=$? after $(elapsed) s"
+  TOTAL=$(( ${TOTAL:-530} - $(elapsed) )); EXTRA="--stage unet $EXTRA"
+fi
 timeout -s INT $(( ${TOTAL:-530} + 35 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
   --total-seconds "${TOTAL:-530}" --export-margin 40 --vae-seconds "${VAE_S:-110}" --export "$RUN/pack" \
-  --no-progress --log-every 200 --workers 12 $EXTRA 2>&1 | tee "$OUT/train.log" | grep --line-buffered -vE "^step [0-9]*[1-9]00 "
+  --no-progress --log-every 200 --workers 12 $COMMON $EXTRA 2>&1 | tee "$OUT/train.log" | grep --line-buffered -vE "^step [0-9]*[1-9]00 "
 echo "train rc=$? after $(elapsed) s"
 if [ -f "$RUN/pack/pipeline.json" ]; then
   tar cf - -C "$RUN" pack | split -b 15M - "$OUT/pack.tar."
