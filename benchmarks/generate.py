@@ -4,6 +4,13 @@ images), random weights, bf16 compute. Target (issue P4): <= 4 s after compilati
 
   python benchmarks/generate.py                 # full size, GPU
   python benchmarks/generate.py --small         # tiny configs, CPU smoke run
+  python benchmarks/generate.py --torch         # + diffusers' StableVideoDiffusionPipeline, same sizes, same run
+
+The PyTorch reference is diffusers' own pipeline built from the same configs with random weights
+(no download): one conditioning image (diffusers has no stereo conditioning; ours encodes two, a
+negligible difference), the same 30 Euler steps at CFG 1.0 (``max_guidance_scale=1.0`` skips the
+unconditional pass there too), the same decode chunk, bf16 weights on a GPU, the video left on the
+device (``output_type="pt"``), timed between CUDA synchronisations.
 """
 from __future__ import annotations
 
@@ -52,6 +59,7 @@ def main(argv=None):
     ap.add_argument("--guidance", type=float, default=1.0, help="1.0 = the paper (no unconditional pass); 2.0 = released code")
     ap.add_argument("--iters", type=int, default=3)
     ap.add_argument("--decode-chunk", type=int, default=25, help="frames per temporal-decoder call (diffusers default 14)")
+    ap.add_argument("--torch", action="store_true", help="also time diffusers' pipeline in this run")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "generate.jsonl"))
     a = ap.parse_args(argv)
 
@@ -92,11 +100,86 @@ def main(argv=None):
            "guidance": a.guidance, "decode_chunk": a.decode_chunk, "init_s": round(t_init, 2), "first_call_s": round(t_compile, 2),
            "generate_s_median": round(med, 4), "generate_s_all": [round(t, 4) for t in times],
            "output_shape": list(out.shape), "output_dtype": str(out.dtype)}
+    if a.torch:
+        del params, out
+        rec["torch"] = bench_torch_pipeline(cfg, h, w, a.steps, a.iters, a.decode_chunk)
+        rec["speedup_vs_diffusers"] = round(rec["torch"]["generate_s_median"] / med, 3)
     print(json.dumps(rec))
+    if a.torch:
+        t = rec["torch"]
+        print(f"diffusers pipeline: {t['generate_s_median']:.3f} s median over {a.iters} (first call "
+              f"{t['first_call_s']:.1f} s); ours {rec['speedup_vs_diffusers']:.2f}x faster")
     print(f"generate: {med:.3f} s median over {a.iters} ({a.steps} steps + decode of {cfg.num_frames} frames at {w}x{h}); "
           f"first call (compile) {t_compile:.1f} s")
     with open(a.out, "a") as f:
         f.write(json.dumps(rec) + "\n")
+
+
+def bench_torch_pipeline(cfg, h, w, steps, iters, decode_chunk):
+    """diffusers' StableVideoDiffusionPipeline from our configs, random weights; median seconds."""
+    import diffusers
+    import torch
+    import transformers
+    from PIL import Image
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    dtype = torch.bfloat16 if dev == "cuda" else torch.float32
+    torch.manual_seed(0)
+    u, v, e = cfg.unet, cfg.vae, cfg.embedder
+    t0 = time.perf_counter()
+    with torch.device(dev):  # initialise on the GPU: 2.2e9 params on the host take minutes
+        unet, vae, clip, sch = _torch_modules(u, v, e)
+    pipe = diffusers.StableVideoDiffusionPipeline(vae=vae.eval(), image_encoder=clip.eval(), unet=unet.eval(),
+                                                  scheduler=sch, feature_extractor=transformers.CLIPImageProcessor())
+    pipe = pipe.to(dev, dtype)
+    t_init = time.perf_counter() - t0
+    pipe.set_progress_bar_config(disable=True)
+    img = Image.fromarray(np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8))
+
+    def run(seed):
+        if dev == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            frames = pipe(img, height=h, width=w, num_frames=cfg.num_frames, num_inference_steps=steps,
+                          min_guidance_scale=1.0, max_guidance_scale=1.0, fps=7, motion_bucket_id=200,
+                          noise_aug_strength=0.02, decode_chunk_size=decode_chunk, output_type="pt",
+                          generator=torch.Generator(dev).manual_seed(seed)).frames
+        if dev == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0, tuple(frames.shape)
+
+    first, shape = run(0)
+    times = [run(1 + i)[0] for i in range(iters)]
+    res = {"framework": f"diffusers {diffusers.__version__} / torch {torch.__version__}", "dtype": str(dtype),
+           "init_s": round(t_init, 2), "first_call_s": round(first, 2), "generate_s_median": round(statistics.median(times), 4),
+           "generate_s_all": [round(t, 4) for t in times], "output_shape": list(shape)}
+    if dev == "cuda":
+        res["peak_bytes"] = int(torch.cuda.max_memory_allocated())
+    del pipe, unet, vae, clip
+    if dev == "cuda":
+        torch.cuda.empty_cache()
+    return res
+
+
+def _torch_modules(u, v, e):
+    import diffusers
+    import transformers
+
+    unet = diffusers.UNetSpatioTemporalConditionModel(**u.to_diffusers_config())
+    vae = diffusers.AutoencoderKLTemporalDecoder(
+        in_channels=3, out_channels=3, block_out_channels=tuple(v.block_out_channels),
+        layers_per_block=v.layers_per_block, latent_channels=v.latent_channels,
+        down_block_types=("DownEncoderBlock2D",) * len(v.block_out_channels))
+    clip = transformers.CLIPVisionModelWithProjection(transformers.CLIPVisionConfig(
+        hidden_size=e.hidden_size, intermediate_size=e.intermediate_size, num_hidden_layers=e.num_hidden_layers,
+        num_attention_heads=e.num_attention_heads, image_size=224, patch_size=e.patch_size,  # the pipeline resizes to 224
+        projection_dim=e.projection_dim, hidden_act=e.hidden_act))
+    sch = diffusers.EulerDiscreteScheduler(
+        num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
+        prediction_type="v_prediction", interpolation_type="linear", use_karras_sigmas=True,
+        sigma_min=0.002, sigma_max=700.0, timestep_spacing="leading", timestep_type="continuous", steps_offset=1)
+    return unet, vae, clip, sch
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ for stage in ${STAGES:-track sim train unet}; do
     sim4k) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
+    gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
     unetq) cmd="python3 benchmarks/unet_step.py --skip-torch --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours: default vs both variants
     unetd) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours (default, both variants) vs diffusers eager
