@@ -156,8 +156,10 @@ def main(argv=None) -> int:
         MP.save_pack(vae_dir, pcfg, {"vae": vparams}, dtype="float32",
                      info=dict(task="push_shape", width=a.width, height=a.height, vae_steps=last.get("step", start),
                                vae_psnr=last.get("psnr"), vae_l1=last.get("l1"), scaling_factor=vae_cfg.scaling_factor))
+        psnr = last.get("psnr")
+        psnr_s = f"PSNR {psnr:.2f} dB" if psnr is not None and psnr == psnr else "no step run, no PSNR"
         print(f"VAE: steps {start}-{last.get('step', start)} in {time.time() - t0:.0f} s "
-              f"({last.get('stopped', 'steps')}), PSNR {last.get('psnr', float('nan')):.2f} dB, "
+              f"({last.get('stopped', 'steps')}), {psnr_s}, "
               f"latent scale {vae_cfg.scaling_factor:.4f} -> {vae_dir} (checkpoint {vae_ckpt_dir})", flush=True)
         if last.get("stopped") == "sigint":
             print("VAE: interrupted; rerun with the same --out to continue", flush=True)
