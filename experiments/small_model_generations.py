@@ -12,6 +12,12 @@ conditioning image).
 
     python experiments/small_model_generations.py --checkpoint assets/checkpoints/push_shape_small \\
         --data data/push_test --n 32 --out out/p5_generations
+
+The same measurement on two references that need no UNet, to tell where a miss comes from:
+``--source real`` tracks the test clips themselves (as the loader packs them at the model's size:
+the ceiling the tracker allows), ``--source vae --checkpoint VAE_PACK`` tracks their round trip
+through a VAE (train_small_push.py's ``OUT/vae`` or a whole pack: the ceiling any UNet on that
+VAE can reach, since the UNet's output goes through the same decoder).
 """
 
 from __future__ import annotations
@@ -32,9 +38,32 @@ def _finite_or_none(x) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+def _vae_round_trip(cfg, vae_params, frames: np.ndarray, batch: int) -> np.ndarray:
+    """``frames (N, T, h, w, 3) uint8`` -> encoded (posterior means) and decoded by the pack's VAE, uint8."""
+    import jax
+    import jax.numpy as jnp
+
+    from dreamitate_jax.video import vae as V
+
+    vp = jax.tree_util.tree_map(jnp.asarray, vae_params)
+
+    @jax.jit
+    def recon(x):
+        x = x.astype(jnp.float32) / 127.5 - 1.0
+        b, t = x.shape[:2]
+        mean, _ = V.encode(vp, cfg.vae, x.reshape((b * t,) + x.shape[2:]))
+        y = V.decode(vp, cfg.vae, mean.reshape((b, t) + mean.shape[1:]), chunk=cfg.decode_chunk)
+        return jnp.clip(jnp.round((y.astype(jnp.float32) + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
+
+    return np.concatenate([np.asarray(recon(jnp.asarray(frames[i:i + batch]))) for i in range(0, len(frames), batch)])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", default=None, help="model pack (--source generate) or a pack with a VAE (--source vae)")
+    p.add_argument("--source", choices=("generate", "vae", "real"), default="generate",
+                   help="what is tracked: the model's dreams, the VAE round trip of the test clips, or the clips")
+    p.add_argument("--size", default="192x112", help="clip size WxH for --source real")
     p.add_argument("--data", required=True, help="test episodes")
     p.add_argument("--n", type=int, default=32)
     p.add_argument("--out", required=True)
@@ -58,8 +87,22 @@ def main(argv=None) -> int:
     from dreamitate_jax.video import pipeline as P
     from dreamitate_jax.video.train_cli import _strip
 
-    cfg, params, info = MP.load_model(a.checkpoint)
-    w, h = int(info["width"]), int(info["height"])
+    if a.source != "real" and not a.checkpoint:
+        raise ValueError(f"--source {a.source} needs --checkpoint")
+    if a.source == "generate":
+        cfg, params, info = MP.load_model(a.checkpoint)
+        w, h, s = int(info["width"]), int(info["height"]), cfg.split
+    elif a.source == "vae":
+        cfg, params, info = MP.load_pack(a.checkpoint)
+        if "vae" not in params:
+            raise ValueError(f"{a.checkpoint}: the pack holds no VAE (parts {sorted(params)})")
+        w, h, s = int(info.get("width", 192)), int(info.get("height", 112)), cfg.split
+    else:
+        try:
+            w, h = (int(v) for v in a.size.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--size: expected WxH, got {a.size!r}") from None
+        cfg, info, s = None, {}, P.PipelineConfig.__dataclass_fields__["split"].default
     listing = ep.list_episodes(a.data)
     paths = listing.complete[: a.n]
     if len(paths) < a.n:
@@ -71,7 +114,11 @@ def main(argv=None) -> int:
     cond = arr["cond_images"]  # (N, 2, h, w, 3)
     t0 = time.time()
     vids = []
-    for i in range(0, len(paths), a.batch):
+    if a.source == "real":
+        vids.append(np.asarray(arr["frames"]))
+    elif a.source == "vae":
+        vids.append(_vae_round_trip(cfg, params["vae"], np.asarray(arr["frames"]), a.batch))
+    for i in range(0, len(paths) if a.source == "generate" else 0, a.batch):
         key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
         v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
                            num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
@@ -82,7 +129,6 @@ def main(argv=None) -> int:
 
     # the policy's tracker (settings for frames of this size)
     track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), size=(w, h), tool="pusher")
-    s = cfg.split
     rows, t1 = [], time.time()
     for i, path in enumerate(paths):
         e = ep.read_episode(path)
@@ -109,7 +155,7 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tracked = [r["dist_m"] for r in rows if "dist_m" in r]
-    res = dict(checkpoint=str(a.checkpoint), n=len(rows), radius_m=a.radius, hit_fraction=hits / max(len(rows), 1),
+    res = dict(source=a.source, checkpoint=None if a.checkpoint is None else str(a.checkpoint), n=len(rows), radius_m=a.radius, hit_fraction=hits / max(len(rows), 1),
                untracked=[r["episode"] for r in rows if r["valid_frames"] == 0],
                # an untracked dream counts as infinitely far; a median past them is written as null
                median_dist_m=_finite_or_none(np.median([r.get("dist_m", np.inf) for r in rows])) if rows else None,
