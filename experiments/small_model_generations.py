@@ -39,22 +39,14 @@ def _finite_or_none(x) -> float | None:
 
 
 def _vae_round_trip(cfg, vae_params, frames: np.ndarray, batch: int) -> np.ndarray:
-    """``frames (N, T, h, w, 3) uint8`` -> encoded (posterior means) and decoded by the pack's VAE, uint8."""
+    """``frames (N, T, h, w, 3) uint8`` through the pack's VAE (``vae.reconstruct_uint8``), ``batch`` clips at a time."""
     import jax
     import jax.numpy as jnp
 
     from dreamitate_jax.video import vae as V
 
     vp = jax.tree_util.tree_map(jnp.asarray, vae_params)
-
-    @jax.jit
-    def recon(x):
-        x = x.astype(jnp.float32) / 127.5 - 1.0
-        b, t = x.shape[:2]
-        mean, _ = V.encode(vp, cfg.vae, x.reshape((b * t,) + x.shape[2:]))
-        y = V.decode(vp, cfg.vae, mean.reshape((b, t) + mean.shape[1:]), chunk=cfg.decode_chunk)
-        return jnp.clip(jnp.round((y.astype(jnp.float32) + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
-
+    recon = jax.jit(lambda x: V.reconstruct_uint8(vp, cfg.vae, x, chunk=cfg.decode_chunk))
     return np.concatenate([np.asarray(recon(jnp.asarray(frames[i:i + batch]))) for i in range(0, len(frames), batch)])
 
 

@@ -80,13 +80,7 @@ def main(argv=None) -> int:
     loader = ClipLoader(episodes, width=W, height=H, batch_size=a.batch, seed=0, spec=spec,
                         max_steps=(a.clips + a.batch - 1) // a.batch, workers=2, prefetch=2, shuffle=False)
 
-    @jax.jit
-    def recon(frames):
-        x = frames.astype(jnp.float32) / 127.5 - 1.0
-        b, t = x.shape[:2]
-        mean, _ = V.encode(vp, vcfg, x.reshape((b * t,) + x.shape[2:]))
-        y = V.decode(vp, vcfg, mean.reshape((b, t) + mean.shape[1:]), chunk=pcfg.decode_chunk)
-        return jnp.clip(jnp.round((y.astype(jnp.float32) + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
+    recon = jax.jit(lambda frames: V.reconstruct_uint8(vp, vcfg, frames, chunk=pcfg.decode_chunk))
 
     rgb = dp.tool_rgb(a.tool)
     kernel = np.ones((5, 5), np.uint8)

@@ -500,6 +500,19 @@ def decode(params, cfg: VAEConfig, z, chunk: int | None = None):
     return out
 
 
+def reconstruct_uint8(params, cfg: VAEConfig, frames, chunk: int | None = None):
+    """Round trip ``frames (B, T, H, W, 3) uint8`` through the VAE: the posterior means of each
+    frame, decoded as clips (``chunk`` as in :func:`decode`), rounded back to uint8. This is the
+    ceiling of what a diffusion model on this VAE can show: its samples pass the same decoder."""
+    if frames.ndim != 5:
+        raise ValueError(f"vae.reconstruct_uint8: frames must be (B, T, H, W, C), got {frames.shape}")
+    x = frames.astype(jnp.float32) / 127.5 - 1.0
+    b, t = x.shape[:2]
+    mean, _ = encode(params, cfg, x.reshape((b * t,) + x.shape[2:]))
+    y = decode(params, cfg, mean.reshape((b, t) + mean.shape[1:]), chunk=chunk)
+    return jnp.clip(jnp.round((y.astype(jnp.float32) + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
+
+
 def decode_diffusion_latents(params, cfg: VAEConfig, latents, chunk: int | None = None):
     """Decode **scaled** diffusion latents (B, T, h, w, latent): divides by ``scaling_factor`` first."""
     return decode(params, cfg, from_diffusion_latent(latents, cfg), chunk=chunk)

@@ -125,3 +125,25 @@ def test_svd_config_param_count_matches_diffusers():
     n_ref = sum(p.numel() for p in m.parameters())
     n_ours = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(V.vae_param_shapes(V.VAEConfig.svd())))
     assert n_ours == n_ref == 97_742_847
+
+
+@pytest.mark.parity
+def test_reconstruct_uint8_matches_diffusers_round_trip(ref_vae):
+    """uint8 clip -> posterior mean -> temporal decode (chunks of 2) -> uint8, against diffusers'
+    encode(...).latent_dist.mode() and decode(num_frames=chunk) on the same weights."""
+    torch = pytest.importorskip("torch")
+    m, d = ref_vae
+    cfg, params = V.load_vae(d)
+    T, chunk = 4, 2
+    frames = np.random.default_rng(2).integers(0, 256, size=(1, T, 32, 40, 3), dtype=np.uint8)
+    x = torch.from_numpy(frames[0].astype(np.float32) / 127.5 - 1.0).permute(0, 3, 1, 2)
+    with torch.no_grad():
+        z = m.encode(x).latent_dist.mode()
+        y = torch.cat([m.decode(z[i:i + chunk], num_frames=chunk).sample for i in range(0, T, chunk)])
+    ref = np.clip(np.round((y.permute(0, 2, 3, 1).numpy() + 1.0) * 127.5), 0, 255).astype(np.uint8)[None]
+    got = np.asarray(jax.jit(lambda p, f: V.reconstruct_uint8(p, cfg, f, chunk=chunk))(params, jnp.asarray(frames)))
+    assert got.dtype == np.uint8 and got.shape == frames.shape
+    diff = np.abs(got.astype(int) - ref.astype(int))
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01, (diff.max(), (diff > 0).mean())
+    with pytest.raises(ValueError, match="reconstruct_uint8"):
+        V.reconstruct_uint8(params, cfg, jnp.asarray(frames[0]))
