@@ -122,15 +122,17 @@ def bench_torch_pipeline(cfg, h, w, steps, iters, decode_chunk):
     import transformers
     from PIL import Image
 
+    from _diffusers_ref import diffusers_modules, svd_scheduler
+
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     dtype = torch.bfloat16 if dev == "cuda" else torch.float32
     torch.manual_seed(0)
-    u, v, e = cfg.unet, cfg.vae, cfg.embedder
     t0 = time.perf_counter()
     with torch.device(dev):  # initialise on the GPU: 2.2e9 params on the host take minutes
-        unet, vae, clip, sch = _torch_modules(u, v, e)
+        unet, vae, clip = diffusers_modules(cfg.unet, cfg.vae, cfg.embedder, clip_image_size=224)
     pipe = diffusers.StableVideoDiffusionPipeline(vae=vae.eval(), image_encoder=clip.eval(), unet=unet.eval(),
-                                                  scheduler=sch, feature_extractor=transformers.CLIPImageProcessor())
+                                                  scheduler=svd_scheduler(),
+                                                  feature_extractor=transformers.CLIPImageProcessor())
     pipe = pipe.to(dev, dtype)
     t_init = time.perf_counter() - t0
     pipe.set_progress_bar_config(disable=True)
@@ -160,26 +162,6 @@ def bench_torch_pipeline(cfg, h, w, steps, iters, decode_chunk):
     if dev == "cuda":
         torch.cuda.empty_cache()
     return res
-
-
-def _torch_modules(u, v, e):
-    import diffusers
-    import transformers
-
-    unet = diffusers.UNetSpatioTemporalConditionModel(**u.to_diffusers_config())
-    vae = diffusers.AutoencoderKLTemporalDecoder(
-        in_channels=3, out_channels=3, block_out_channels=tuple(v.block_out_channels),
-        layers_per_block=v.layers_per_block, latent_channels=v.latent_channels,
-        down_block_types=("DownEncoderBlock2D",) * len(v.block_out_channels))
-    clip = transformers.CLIPVisionModelWithProjection(transformers.CLIPVisionConfig(
-        hidden_size=e.hidden_size, intermediate_size=e.intermediate_size, num_hidden_layers=e.num_hidden_layers,
-        num_attention_heads=e.num_attention_heads, image_size=224, patch_size=e.patch_size,  # the pipeline resizes to 224
-        projection_dim=e.projection_dim, hidden_act=e.hidden_act))
-    sch = diffusers.EulerDiscreteScheduler(
-        num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
-        prediction_type="v_prediction", interpolation_type="linear", use_karras_sigmas=True,
-        sigma_min=0.002, sigma_max=700.0, timestep_spacing="leading", timestep_type="continuous", steps_offset=1)
-    return unet, vae, clip, sch
 
 
 if __name__ == "__main__":

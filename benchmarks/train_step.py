@@ -131,22 +131,14 @@ def bench_torch(pcfg, tcfg, batch, steps, warmup, small):
     import diffusers
     import numpy as np
     import torch
-    import transformers
+
+    from _diffusers_ref import diffusers_modules
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(0)
-    unet = diffusers.UNetSpatioTemporalConditionModel(**pcfg.unet.to_diffusers_config()).to(dev)
-    vcfg = pcfg.vae
-    vae = diffusers.AutoencoderKLTemporalDecoder(
-        in_channels=3, out_channels=3, block_out_channels=tuple(vcfg.block_out_channels),
-        layers_per_block=vcfg.layers_per_block, latent_channels=vcfg.latent_channels,
-        down_block_types=("DownEncoderBlock2D",) * len(vcfg.block_out_channels),
-    ).to(dev).eval()
+    unet, vae, clip = diffusers_modules(pcfg.unet, pcfg.vae, pcfg.embedder)
+    unet, vae, clip = unet.to(dev), vae.to(dev).eval(), clip.to(dev).eval()
     e = pcfg.embedder
-    clip = transformers.CLIPVisionModelWithProjection(transformers.CLIPVisionConfig(
-        hidden_size=e.hidden_size, intermediate_size=e.intermediate_size, num_hidden_layers=e.num_hidden_layers,
-        num_attention_heads=e.num_attention_heads, image_size=e.image_size, patch_size=e.patch_size,
-        projection_dim=e.projection_dim, hidden_act=e.hidden_act)).to(dev).eval()
     for m in (vae, clip):
         m.requires_grad_(False)
     if tcfg.remat != "none":

@@ -46,8 +46,9 @@ def _vae_round_trip(cfg, vae_params, frames: np.ndarray, batch: int) -> np.ndarr
     from dreamitate_jax.video import vae as V
 
     vp = jax.tree_util.tree_map(jnp.asarray, vae_params)
-    recon = jax.jit(lambda x: V.reconstruct_uint8(vp, cfg.vae, x, chunk=cfg.decode_chunk))
-    return np.concatenate([np.asarray(recon(jnp.asarray(frames[i:i + batch]))) for i in range(0, len(frames), batch)])
+    recon = jax.jit(V.reconstruct_uint8, static_argnums=(1, 3))
+    return np.concatenate([np.asarray(recon(vp, cfg.vae, jnp.asarray(frames[i:i + batch]), cfg.decode_chunk))
+                           for i in range(0, len(frames), batch)])
 
 
 def main(argv=None) -> int:
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
             w, h = (int(v) for v in a.size.lower().split("x"))
         except ValueError:
             raise ValueError(f"--size: expected WxH, got {a.size!r}") from None
-        cfg, info, s = None, {}, P.PipelineConfig.__dataclass_fields__["split"].default
+        cfg, info, s = None, {}, P.PipelineConfig.split  # the packed clip's layout (camera 1: frames 0..s-1)
     listing = ep.list_episodes(a.data)
     paths = listing.complete[: a.n]
     if len(paths) < a.n:
@@ -105,18 +106,19 @@ def main(argv=None) -> int:
     loader.close()
     cond = arr["cond_images"]  # (N, 2, h, w, 3)
     t0 = time.time()
-    vids = []
     if a.source == "real":
-        vids.append(np.asarray(arr["frames"]))
+        vids = np.asarray(arr["frames"])
     elif a.source == "vae":
-        vids.append(_vae_round_trip(cfg, params["vae"], np.asarray(arr["frames"]), a.batch))
-    for i in range(0, len(paths) if a.source == "generate" else 0, a.batch):
-        key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
-        v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
-                           num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
-                           motion_bucket_id=int(info["motion_bucket_id"]))
-        vids.append(np.asarray(jax.device_get(v)))
-    vids = np.concatenate(vids)
+        vids = _vae_round_trip(cfg, params["vae"], np.asarray(arr["frames"]), a.batch)
+    else:
+        vids = []
+        for i in range(0, len(paths), a.batch):
+            key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
+            v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
+                               num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
+                               motion_bucket_id=int(info["motion_bucket_id"]))
+            vids.append(np.asarray(jax.device_get(v)))
+        vids = np.concatenate(vids)
     gen_s = time.time() - t0
 
     # the policy's tracker (settings for frames of this size)

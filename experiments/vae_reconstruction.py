@@ -80,7 +80,8 @@ def main(argv=None) -> int:
     loader = ClipLoader(episodes, width=W, height=H, batch_size=a.batch, seed=0, spec=spec,
                         max_steps=(a.clips + a.batch - 1) // a.batch, workers=2, prefetch=2, shuffle=False)
 
-    recon = jax.jit(lambda frames: V.reconstruct_uint8(vp, vcfg, frames, chunk=pcfg.decode_chunk))
+    recon_jit = jax.jit(V.reconstruct_uint8, static_argnums=(1, 3))
+    recon = lambda frames: recon_jit(vp, vcfg, frames, pcfg.decode_chunk)
 
     rgb = dp.tool_rgb(a.tool)
     kernel = np.ones((5, 5), np.uint8)
