@@ -24,11 +24,12 @@ echo "train rc=$? after $(elapsed) s"
 if [ -f "$RUN/pack/pipeline.json" ]; then
   tar cf - -C "$RUN" pack | split -b 15M - "$OUT/pack.tar."
 fi
-# the VAE pack (4 MB) and its latest checkpoint (13 MB): carry RUN/vae_ckpt into the next call
-# (RUN under the repository, e.g. RUN=runs/push_small) and the VAE stage goes on from there
-[ -f "$RUN/vae/pipeline.json" ] && cp -r "$RUN/vae" "$OUT/vae"
+# the VAE pack (4 MB) and its latest checkpoint (13 MB), one archive each (the device returns at
+# most 8 files): unpack vae_ckpt.tar into RUN/vae_ckpt and carry it into the next call (RUN under
+# the repository, e.g. RUN=runs/push_small), and the VAE stage goes on from there
+[ -f "$RUN/vae/pipeline.json" ] && tar cf "$OUT/vae.tar" -C "$RUN" vae
 if [ -d "$RUN/vae_ckpt" ]; then
   last=$(ls "$RUN/vae_ckpt" | grep -E '^[0-9]+$' | sort -n | tail -1)
-  [ -n "$last" ] && mkdir -p "$OUT/vae_ckpt" && cp -r "$RUN/vae_ckpt/$last" "$OUT/vae_ckpt/"
+  [ -n "$last" ] && tar cf "$OUT/vae_ckpt.tar" -C "$RUN/vae_ckpt" "$last"
 fi
 echo "total $(elapsed) s"
