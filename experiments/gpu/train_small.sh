@@ -4,6 +4,9 @@
 #   TOTAL=530 VAE_S=110 bash experiments/gpu/train_small.sh
 # VAE_FIRST=1 RUN=runs/vae_run: continue RUN/vae_ckpt for VAE_S s, then the UNet in what is left
 # COMMON: arguments of both calls (e.g. --config tiny); EXTRA: of the UNet call only
+# Training and the P5 generations in one call (the pack never leaves the machine):
+#   RUN=runs/gpu1 DATA=data/push_ov_192 TOTAL=390 VAE_S=150 NO_VAE_CKPT=1 bash experiments/gpu/train_small.sh; \
+#   CK=runs/gpu1/pack P7=0 bash experiments/gpu/evaluate_small.sh   (carry .whl, .gl, data/push_test)
 cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 DATA=${DATA:-data/push_ov}
 echo "episodes: $(ls "$DATA" | wc -l)"
@@ -28,7 +31,7 @@ fi
 # most 8 files): unpack vae_ckpt.tar into RUN/vae_ckpt and carry it into the next call (RUN under
 # the repository, e.g. RUN=runs/push_small), and the VAE stage goes on from there
 [ -f "$RUN/vae/pipeline.json" ] && tar cf "$OUT/vae.tar" -C "$RUN" vae
-if [ -d "$RUN/vae_ckpt" ]; then
+if [ -d "$RUN/vae_ckpt" ] && [ -z "$NO_VAE_CKPT" ]; then  # NO_VAE_CKPT=1: not returned
   last=$(ls "$RUN/vae_ckpt" | grep -E '^[0-9]+$' | sort -n | tail -1)
   [ -n "$last" ] && tar cf "$OUT/vae_ckpt.tar" -C "$RUN/vae_ckpt" "$last"
 fi
