@@ -36,6 +36,7 @@ then the UNet with ``--vae-pack`` and, from the second call on, ``--init-pack``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -78,6 +79,10 @@ def main(argv=None) -> int:
     p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
     p.add_argument("--vae-pack", default=None, help="a trained VAE pack to freeze (skips the VAE stage; e.g. one "
                                                    "brought back from an earlier GPU call)")
+    p.add_argument("--vae-init", default=None,
+                   help="start the VAE stage from this pack's VAE weights, with a fresh optimiser (e.g. a VAE "
+                        "trained in an earlier session whose checkpoint is gone); a checkpoint in OUT/vae_ckpt "
+                        "takes precedence")
     p.add_argument("--export", default=None, help="model pack to write at the end (default OUT/pack)")
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
@@ -94,6 +99,7 @@ def main(argv=None) -> int:
 
     import jax
 
+    from dreamitate_jax.camera import atomic_write_text
     from dreamitate_jax.data.clips import task_spec
     from dreamitate_jax.data.loader import ClipLoader
     from dreamitate_jax.video import modelpack as MP
@@ -137,6 +143,22 @@ def main(argv=None) -> int:
                                  fg_weight=a.vae_fg_weight)
         ckpt = Checkpointer(vae_ckpt_dir, every=a.vae_checkpoint_every, keep=2, async_save=False)
         start = ckpt.latest_step() or 0
+        # --vae-init: the pack's weights seed this run (recorded in OUT/vae_init.json, so that a
+        # resumed run still reports the steps behind them); a checkpoint, when there is one, wins
+        init_params, init_rec = None, out / "vae_init.json"
+        if a.vae_init is not None and ckpt.latest_step() is None:
+            icfg, iparams, iinfo = MP.load_pack(a.vae_init)
+            if "vae" not in iparams:
+                raise ValueError(f"--vae-init: {a.vae_init} holds no VAE")
+            same = lambda c: dataclasses.replace(c, scaling_factor=1.0)
+            if same(icfg.vae) != same(pcfg.vae):
+                raise ValueError(f"--vae-init: {a.vae_init}'s VAE is not the --config {a.config} VAE")
+            init_params = iparams["vae"]
+            atomic_write_text(init_rec, json.dumps(dict(pack=str(a.vae_init), steps=int(iinfo.get("vae_steps", 0)))))
+            print(f"VAE: starting from {a.vae_init} ({iinfo.get('vae_steps', '?')} steps)", flush=True)
+        elif a.vae_init is not None:
+            print(f"VAE: --vae-init ignored, continuing the checkpoint in {vae_ckpt_dir}", flush=True)
+        init_steps = json.loads(init_rec.read_text())["steps"] if init_rec.is_file() else 0
         loader = ClipLoader(episodes, width=a.width, height=a.height, batch_size=a.vae_batch, seed=a.seed + 17,
                             spec=spec, start_step=start, max_steps=max(a.vae_steps, start), workers=a.workers,
                             prefetch=4, cache_dir=cache)
@@ -146,7 +168,7 @@ def main(argv=None) -> int:
             vparams, vae_cfg, hist = TV.train_vae(loader, pcfg.vae, vcfg, jax.random.PRNGKey(a.seed + 17),
                                                   max_seconds=vae_seconds, log_every=min(a.log_every, 50),
                                                   checkpointer=ckpt, checkpoint_seconds=a.vae_checkpoint_seconds,
-                                                  scale_batches=scale_batches)
+                                                  scale_batches=scale_batches, params=init_params)
         finally:
             loader.close()
             ckpt.close()
@@ -155,6 +177,7 @@ def main(argv=None) -> int:
         last = hist[-1] if hist else {}
         MP.save_pack(vae_dir, pcfg, {"vae": vparams}, dtype="float32",
                      info=dict(task="push_shape", width=a.width, height=a.height, vae_steps=last.get("step", start),
+                               vae_init_steps=init_steps, vae_total_steps=init_steps + last.get("step", start),
                                vae_psnr=last.get("psnr"), vae_l1=last.get("l1"), scaling_factor=vae_cfg.scaling_factor))
         psnr = last.get("psnr")
         psnr_s = f"PSNR {psnr:.2f} dB" if psnr is not None and psnr == psnr else "no step run, no PSNR"

@@ -11,6 +11,8 @@ cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 DATA=${DATA:-data/push_ov}
 echo "episodes: $(ls "$DATA" | wc -l)"
 RUN=${RUN:-/tmp/push_small}
+# VAE_INIT=PACK: the VAE stage starts from that pack's VAE (fresh optimiser), e.g. one trained on a CPU
+COMMON="$COMMON ${VAE_INIT:+--vae-init $VAE_INIT}"
 if [ -n "$VAE_FIRST" ]; then
   # continue the VAE checkpoint carried in RUN/vae_ckpt for VAE_S seconds (rewrites RUN/vae), then
   # train the UNet on it with what is left of TOTAL
