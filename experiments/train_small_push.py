@@ -142,11 +142,13 @@ def main(argv=None) -> int:
                                  max_frames=a.vae_frames, b1=a.vae_b1, b2=a.vae_b2, warmup_steps=a.vae_warmup,
                                  fg_weight=a.vae_fg_weight)
         ckpt = Checkpointer(vae_ckpt_dir, every=a.vae_checkpoint_every, keep=2, async_save=False)
-        start = ckpt.latest_step() or 0
-        # --vae-init: the pack's weights seed this run (recorded in OUT/vae_init.json, so that a
-        # resumed run still reports the steps behind them); a checkpoint, when there is one, wins
+        latest = ckpt.latest_step()
+        start = latest or 0
+        # --vae-init: the pack's weights seed this run. The steps behind them (the pack's own total,
+        # so that seeding can chain across sessions) are recorded in OUT/vae_init.json, which a
+        # resumed run reads; a checkpoint, when there is one, wins; a run from scratch drops it
         init_params, init_rec = None, out / "vae_init.json"
-        if a.vae_init is not None and ckpt.latest_step() is None:
+        if latest is None and a.vae_init is not None:
             icfg, iparams, iinfo = MP.load_pack(a.vae_init)
             if "vae" not in iparams:
                 raise ValueError(f"--vae-init: {a.vae_init} holds no VAE")
@@ -154,8 +156,11 @@ def main(argv=None) -> int:
             if same(icfg.vae) != same(pcfg.vae):
                 raise ValueError(f"--vae-init: {a.vae_init}'s VAE is not the --config {a.config} VAE")
             init_params = iparams["vae"]
-            atomic_write_text(init_rec, json.dumps(dict(pack=str(a.vae_init), steps=int(iinfo.get("vae_steps", 0)))))
-            print(f"VAE: starting from {a.vae_init} ({iinfo.get('vae_steps', '?')} steps)", flush=True)
+            behind = int(iinfo.get("vae_total_steps", iinfo.get("vae_steps", 0)))
+            atomic_write_text(init_rec, json.dumps(dict(pack=str(a.vae_init), steps=behind)))
+            print(f"VAE: starting from {a.vae_init} ({behind} steps)", flush=True)
+        elif latest is None:
+            init_rec.unlink(missing_ok=True)
         elif a.vae_init is not None:
             print(f"VAE: --vae-init ignored, continuing the checkpoint in {vae_ckpt_dir}", flush=True)
         init_steps = json.loads(init_rec.read_text())["steps"] if init_rec.is_file() else 0

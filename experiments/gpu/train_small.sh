@@ -4,9 +4,11 @@
 #   TOTAL=530 VAE_S=110 bash experiments/gpu/train_small.sh
 # VAE_FIRST=1 RUN=runs/vae_run: continue RUN/vae_ckpt for VAE_S s, then the UNet in what is left
 # COMMON: arguments of both calls (e.g. --config tiny); EXTRA: of the UNet call only
-# Training and the P5 generations in one call (the pack never leaves the machine):
-#   RUN=runs/gpu1 DATA=data/push_ov_192 TOTAL=390 VAE_S=150 NO_VAE_CKPT=1 bash experiments/gpu/train_small.sh; \
-#   CK=runs/gpu1/pack P7=0 bash experiments/gpu/evaluate_small.sh   (carry .whl, .gl, data/push_test)
+# Training (the UNet on the shipped VAE) and the P5 generations in one call (carry data/push_ov_192,
+# data/push_test, .whl_eval, .gl; the pack never leaves the machine):
+#   export WHL=.whl_eval; RUN=runs/gpu1 DATA=data/push_ov_192 TOTAL=390 NO_VAE_CKPT=1 \
+#     EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae" bash experiments/gpu/train_small.sh; \
+#   CK=runs/gpu1/pack P7=0 bash experiments/gpu/evaluate_small.sh
 cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 DATA=${DATA:-data/push_ov}
 echo "episodes: $(ls "$DATA" | wc -l)"

@@ -84,5 +84,17 @@ def test_vae_init_seeds_a_new_run_with_a_packs_weights(tmp_path, tsp, capsys):
     info = MP.load_pack(more / "vae")[2]
     assert info["vae_steps"] == 3 and info["vae_total_steps"] == 5
 
+    # seeding chains: a pack that was itself seeded passes on its total
+    chain = tmp_path / "chain"
+    assert tsp.main(base + ["--out", str(chain), "--vae-init", str(more / "vae"), "--vae-steps", "1"]) == 0
+    info = MP.load_pack(chain / "vae")[2]
+    assert info["vae_init_steps"] == 5 and info["vae_total_steps"] == 6
+    # a run from scratch in a folder that once was seeded reports no steps behind it
+    shutil.rmtree(chain / "vae_ckpt")
+    shutil.rmtree(chain / "vae")
+    assert tsp.main(base + ["--out", str(chain), "--vae-steps", "1"]) == 0
+    info = MP.load_pack(chain / "vae")[2]
+    assert info["vae_init_steps"] == 0 and info["vae_total_steps"] == 1
+
     with pytest.raises(ValueError, match="not the --config"):
         tsp.main(base + ["--out", str(tmp_path / "other"), "--vae-init", str(first / "vae"), "--config", "micro"])
