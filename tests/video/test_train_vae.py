@@ -182,11 +182,14 @@ def test_train_vae_stops_between_steps_on_sigint_and_saves(tmp_path):
         if line.startswith("vae step 2 "):
             signal.raise_signal(signal.SIGINT)
 
+    # the handler the loop must put back: Python's default, or SIG_IGN where the test process was
+    # started in the background of a shell without job control (SIGINT ignored from the start)
+    before = signal.getsignal(signal.SIGINT)
     with Checkpointer(tmp_path / "ck", every=100, keep=2, async_save=False) as ck:
         _, _, hist = TV.train_vae(_Batches(), VCFG, cfg, jax.random.PRNGKey(0), log=log, log_every=1,
                                   checkpointer=ck)
         assert hist[-1]["stopped"] == "sigint" and hist[-1]["step"] == 2 and ck.all_steps() == [2]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
 
 
 def dataclasses_replace(cfg, **kw):
