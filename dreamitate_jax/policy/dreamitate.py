@@ -320,8 +320,14 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     axis in 30-deg steps up to its ``symmetry`` order n about that axis (default: the ``tool``'s
     in ``TOOL_SYMMETRIES``, else 1), i.e. 30 .. 360/n - 30 deg (30..150 for the pusher); and
     the neighbouring frames' poses are tried twice (``TrackConfig.axis_turns_deg``, ``neighbour_rounds``; measured on the oracle dreams
-    of ``experiments/oracle_gap.py``, experiments/RESULTS.md). Larger frames: the tracker's
-    defaults."""
+    of ``experiments/oracle_gap.py``, experiments/RESULTS.md). The pusher seen this small also
+    fits both silhouettes about as well flipped end to end (z axis up, frame ~15 cm lower): the
+    winner's flips are tried too and the candidates are chosen over the whole clip with a cost of
+    0.5 (summed IoU) per 180 deg the tool's axis turns between frames, after a forward and a
+    backward pass that carry each frame's pose to the next (``flip_hypotheses``,
+    ``axis_smoothing``, ``sweeps``); without them 2 of the 32 test clips (as the loader packs them) and 4 of
+    their VAE round trips ended ~15 cm off, flagged valid (experiments/RESULTS.md). Larger
+    frames: the tracker's defaults."""
     from ..tracking.refine import RefineConfig
     from ..tracking.track import TrackConfig
 
@@ -333,7 +339,7 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
                                                fine_iters=8), coarse_faces=100, fine_faces=200, joint_top_k=2,
                            joint_iters=6, redetect_thresh=0.5, valid_thresh=0.5,
                            axis_turns_deg=tuple(float(a) for a in range(30, 360 // n_sym, 30)),
-                           neighbour_rounds=2)
+                           neighbour_rounds=2, flip_hypotheses=True, axis_smoothing=0.5, sweeps=2)
     return TrackConfig()
 
 

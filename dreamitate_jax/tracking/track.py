@@ -16,8 +16,10 @@ Fusion (``TrackConfig.fusion``):
   view is often ambiguous -- the hand hides the tool, or it is seen end-on), plus
   ``joint_top_k`` stereo hypotheses (tool centre triangulated from the two boxes, rotation
   hypotheses scored by the IoU summed over both views, refined jointly at the coarse size);
-  all are refined and the one with the highest summed IoU is kept. Parallel over frames and
-  starts (vmapped).
+  all are refined and the one with the highest summed IoU is kept (or, with
+  ``TrackConfig.axis_smoothing``, the sequence of candidates that best trades the summed IoU
+  against turns of the tool's axis between frames: :func:`select_smooth`). Parallel over frames
+  and starts (vmapped).
 
 Frames where a view finds no tool, where the pose is non-finite or where the final IoU in
 either view is below ``valid_thresh`` are flagged ``valid = False`` (their poses are still
@@ -52,7 +54,8 @@ from .refine import (
     view_crop,
 )
 
-__all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo", "track_inputs"]
+__all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo", "track_inputs",
+           "select_smooth"]
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,18 @@ class TrackConfig:
     that fits its shaft and not the paddle's heading, 45-90 deg off; the turns reach the right
     basin). Empty: no second round; neighbour_rounds: then, this many times, each frame's
     neighbours' poses (frames t - 1 and t + 1) are refined jointly against frame t and kept if
-    they fit better (a heading found in some frames spreads to the frames that missed it)."""
+    they fit better (a heading found in some frames spreads to the frames that missed it);
+    flip_hypotheses: also try the joint winner flipped end to end (turned 180 deg about its own
+    x and y axes through the mesh's box centre): a rod-like tool seen small fits its silhouettes
+    about as well either way round (the pusher at 192x112, IoU within 0.05), and plain refinement
+    never crosses over; axis_smoothing: if > 0, the candidates are chosen jointly over the clip
+    (:func:`select_smooth`, a Viterbi pass) to maximise the summed IoU minus ``axis_smoothing``
+    times the angle (in units of pi) the tool's z axis turns between consecutive frames, instead
+    of frame by frame (used by the neighbour rounds too): a flip is then taken only where the
+    silhouettes clearly ask for it. 0: per frame (:func:`_select`); sweeps: then this many
+    sequential passes through the clip, alternately forwards and backwards (:func:`_sweep`), each
+    refining the pose kept at the frame before against the next frame: a pose right in some
+    frames reaches all of them (the neighbour rounds reach one frame further per round)."""
 
     refine: RefineConfig = field(default_factory=RefineConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -82,6 +96,9 @@ class TrackConfig:
     joint_sigma: tuple = (1.0, 0.5)
     axis_turns_deg: tuple = ()
     neighbour_rounds: int = 0
+    flip_hypotheses: bool = False
+    axis_smoothing: float = 0.0
+    sweeps: int = 0
 
 
 class TrackResult(NamedTuple):
@@ -240,6 +257,81 @@ def _select(T_c, iou_c, found):
             jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
 
 
+def _flips_about_centre(centre) -> jnp.ndarray:
+    """``(2, 4, 4)``: 180-deg turns about the tool's x and y axes through ``centre`` (3,), right-multiplied."""
+    Rs = jnp.asarray(np.stack([np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])]), jnp.float32)
+    c = jnp.asarray(centre, jnp.float32)
+    return jax.vmap(lambda R: geo.make_pose(R, c - R @ c))(Rs)
+
+
+def select_smooth(T_c, iou_c, found, weight: float):
+    """Candidates chosen jointly over the clip by dynamic programming (Viterbi).
+
+    ``T_c (T, C, 4, 4)`` candidate poses, ``iou_c (T, C, 2)`` their IoUs, ``found (T, 2)``.
+    Maximises ``sum_t u_t(c_t) - weight * sum_t angle(z(c_{t-1}), z(c_t)) / pi`` where ``u`` is
+    the IoU summed over the views that found the tool and ``z`` a candidate's z axis (turns about
+    that axis, which symmetric tools make ambiguous, cost nothing). Links into or out of a frame
+    with no detection in either view cost nothing (nothing is known there); a non-finite
+    candidate is never chosen where a finite one exists. Returns ``(T (T, 4, 4), iou (T, 2))``
+    like :func:`_select`; with ``weight = 0`` the same choice."""
+    finite = jnp.all(jnp.isfinite(T_c), (-1, -2))
+    u = jnp.where(finite, jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1), -1e3)  # (T, C)
+    z = jnp.where(finite[..., None], T_c[..., :3, 2], 0.0)
+    z = z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-9)
+    cos = jnp.clip(jnp.einsum("tik,tjk->tij", z[:-1], z[1:]), -1.0, 1.0)  # (T-1, C, C)
+    seen = jnp.any(found, -1)
+    link = (seen[:-1] & seen[1:]).astype(jnp.float32)[:, None, None]
+    pair = weight * link * jnp.arccos(cos) / jnp.pi
+
+    def fwd(acc, xs):
+        p, ut = xs
+        tot = acc[:, None] - p  # (C_prev, C)
+        back = jnp.argmax(tot, 0)
+        return jnp.max(tot, 0) + ut, back
+
+    acc, backs = jax.lax.scan(fwd, u[0], (pair, u[1:]))  # backs (T-1, C)
+    last = jnp.argmax(acc)
+
+    def bwd(j, b):
+        i = b[j]
+        return i, i
+
+    _, prev = jax.lax.scan(bwd, last, backs, reverse=True)  # prev[t] = choice at frame t
+    best = jnp.concatenate([prev, last[None]])
+    return (jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0],
+            jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
+
+
+def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, T_c2_c1, cfg: TrackConfig, reverse=False):
+    """One sequential pass through the clip (backwards if ``reverse``): at each frame the pose kept
+    at the frame before is refined jointly against this frame and kept instead of this frame's
+    selection ``T_s (T, 4, 4)`` (IoUs ``iou_s (T, 2)``) if it scores better (summed IoU, less
+    ``axis_smoothing`` x the z-axis turn from the frame before / pi); a pose found anywhere thus
+    reaches every frame, not only the neighbours (across frames without the tool too). Returns the propagated poses and their IoUs
+    ``(T, 4, 4), (T, 2)`` (candidates for the final selection)."""
+    seen = jnp.any(found, -1)
+
+    def gain(T, iou, f, T_prev, link):
+        cos = jnp.clip(jnp.dot(T[:3, 2], T_prev[:3, 2]), -1.0, 1.0)
+        u = jnp.sum(jnp.where(f, iou, 0.0)) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
+        return jnp.where(jnp.all(jnp.isfinite(T)), u, -1e3)
+
+    def step(carry, xs):
+        T_prev, has_prev = carry  # the pose kept at the last frame that saw the tool
+        T_k, iou_k, a, b, f, seen_t = xs
+        T_p, iou_p = _joint_refine(T_prev, mesh_f, a, b, T_c2_c1, cfg)
+        link = has_prev.astype(jnp.float32)
+        take = gain(T_p, iou_p, f, T_prev, link) > gain(T_k, iou_k, f, T_prev, link)
+        T_keep = jnp.where(take, T_p, T_k)
+        # a frame without the tool in either view passes the last pose on unchanged
+        return (jnp.where(seen_t, T_keep, T_prev), has_prev | seen_t), (T_p, iou_p)
+
+    xs = (T_s, iou_s, o1, o2, found, seen)
+    init = (T_s[-1] if reverse else T_s[0], jnp.array(False))
+    _, (T_p, iou_p) = jax.lax.scan(step, init, xs, reverse=reverse)
+    return T_p, iou_p
+
+
 @partial(jax.jit, static_argnames=("cfg",))
 def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
     T_views, s_views = track_views(mesh_c, mesh_f, obs, rotations, cfg)
@@ -265,16 +357,27 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
         joint = jax.vmap(jax.vmap(_joint_refine, in_axes=(0, None, None, None, None, None)),
                          in_axes=(0, None, 0, 0, None, None))
         T_c, iou_c = joint(cands, mesh_f, o1, o2, T_c2_c1, cfg)  # (T, C, 4, 4), (T, C, 2)
-        select = partial(_select, found=found)
+        if cfg.axis_smoothing > 0:
+            select = partial(select_smooth, found=found, weight=cfg.axis_smoothing)
+        else:
+            select = partial(_select, found=found)
+        extra = []
         if cfg.axis_turns_deg:
-            turns = jnp.asarray(_turns_about_z(cfg.axis_turns_deg))  # (A, 4, 4)
-            T_t, iou_t = joint(select(T_c, iou_c)[0][:, None] @ turns[None], mesh_f, o1, o2, T_c2_c1, cfg)
+            extra.append(jnp.asarray(_turns_about_z(cfg.axis_turns_deg)))  # (A, 4, 4)
+        if cfg.flip_hypotheses:
+            extra.append(_flips_about_centre(0.5 * (mesh_f.verts.min(0) + mesh_f.verts.max(0))))
+        if extra:
+            moves = jnp.concatenate(extra)
+            T_t, iou_t = joint(select(T_c, iou_c)[0][:, None] @ moves[None], mesh_f, o1, o2, T_c2_c1, cfg)
             T_c, iou_c = jnp.concatenate([T_c, T_t], 1), jnp.concatenate([iou_c, iou_t], 1)
         for _ in range(cfg.neighbour_rounds):
             T_s = select(T_c, iou_c)[0]
             nb = jnp.stack([jnp.concatenate([T_s[:1], T_s[:-1]]), jnp.concatenate([T_s[1:], T_s[-1:]])], 1)
             T_n, iou_n = joint(nb, mesh_f, o1, o2, T_c2_c1, cfg)
             T_c, iou_c = jnp.concatenate([T_c, T_n], 1), jnp.concatenate([iou_c, iou_n], 1)
+        for k in range(cfg.sweeps):
+            T_n, iou_n = _sweep(*select(T_c, iou_c), mesh_f, o1, o2, found, T_c2_c1, cfg, reverse=k % 2 == 1)
+            T_c, iou_c = jnp.concatenate([T_c, T_n[:, None]], 1), jnp.concatenate([iou_c, iou_n[:, None]], 1)
         T_fused, ious = select(T_c, iou_c)
     elif cfg.fusion == "midpoint":
         T_fused = T_mid

@@ -98,3 +98,83 @@ def test_super_fibonacci_rotations_are_near_uniform():
     tr = np.einsum("qij,hij->qh", Q, R)
     nearest = np.degrees(np.arccos(np.clip((tr.max(1) - 1) / 2, -1, 1)))
     assert nearest.max() < 40.0
+
+
+def _random_candidates(seed, T=5, C=3):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    Tc = np.tile(np.eye(4), (T, C, 1, 1))
+    Tc[..., :3, :3] = Rotation.random(T * C, random_state=seed).as_matrix().reshape(T, C, 3, 3)
+    Tc[..., :3, 3] = rng.normal(size=(T, C, 3))
+    return Tc, rng.uniform(0, 1, (T, C, 2)), rng.uniform(size=(T, 2)) > 0.25
+
+
+def _chosen(T_sel, Tc):
+    d = np.nan_to_num(np.abs(Tc - np.asarray(T_sel)[:, None]).max((-1, -2)), nan=np.inf)
+    return tuple(int(i) for i in np.argmin(d, 1))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_select_smooth_is_the_exhaustive_optimum(seed):
+    """The Viterbi choice equals brute force over all C^T paths of the stated objective: summed
+    IoU of the views that found the tool, minus weight x the z-axis angle / pi between frames
+    that both saw it, written here independently with numpy."""
+    import itertools
+
+    from dreamitate_jax.tracking.track import _select, select_smooth
+
+    Tc, iou, found = _random_candidates(seed)
+    w = 0.7
+    seen = found.any(-1)
+
+    def objective(path):
+        u = sum(float((iou[t, c] * found[t]).sum()) for t, c in enumerate(path))
+        turn = sum(np.arccos(np.clip(Tc[t - 1, path[t - 1], :3, 2] @ Tc[t, path[t], :3, 2], -1, 1)) / np.pi
+                   for t in range(1, len(path)) if seen[t - 1] and seen[t])
+        return u - w * turn
+
+    best = max(itertools.product(range(Tc.shape[1]), repeat=len(Tc)), key=objective)
+    T_sel, iou_sel = select_smooth(jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found), w)
+    assert _chosen(T_sel, Tc) == best
+    np.testing.assert_allclose(iou_sel, iou[np.arange(len(Tc)), list(best)], rtol=1e-6)
+    # weight 0: the per-frame choice
+    T0, _ = select_smooth(jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found), 0.0)
+    T1, _ = _select(jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found))
+    np.testing.assert_allclose(T0, T1)
+
+
+def test_select_smooth_rejects_a_short_flip_and_never_a_non_finite_pose():
+    """A flipped candidate (z axis reversed) that fits two middle frames slightly better than the
+    right pose is taken frame by frame but not over the clip; a NaN candidate is never chosen."""
+    from dreamitate_jax.tracking.track import _flips_about_centre, _select, select_smooth
+
+    T = 6
+    right = np.tile(np.eye(4), (T, 1, 1))
+    right[:, :3, 3] = np.linspace([0, 0, 0.5], [0.1, 0, 0.5], T)
+    flipped = right @ np.asarray(_flips_about_centre(np.array([0.0, 0.0, 0.09])))[0]
+    # the flip turns about the centre: the centre stays, the z axis reverses
+    np.testing.assert_allclose(flipped[:, :3, :3] @ [0, 0, 0.09] + flipped[:, :3, 3],
+                               right[:, :3, :3] @ [0, 0, 0.09] + right[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(flipped[:, :3, 2], -right[:, :3, 2], atol=1e-6)
+    bad = np.full_like(right, np.nan)
+    Tc = np.stack([right, flipped, bad], 1)
+    iou = np.zeros((T, 3, 2)) + 0.80
+    iou[:, 1] = 0.75
+    iou[2:4, 1] = 0.83  # the flip wins frames 2 and 3 by 0.06 summed over the views, loses the rest
+    iou[:, 2] = 0.99  # the NaN candidate "scores" best everywhere
+    found = np.ones((T, 2), bool)
+    args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found))
+    assert _chosen(_select(*args)[0], Tc) == (0, 0, 1, 1, 0, 0)
+    assert _chosen(select_smooth(*args, 0.5)[0], Tc) == (0,) * T
+    # the flip over the whole second half, clearly better there, is kept: one turn costs 0.5
+    iou[:, 1] = 0.60
+    iou[3:, 1] = 0.95
+    args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found))
+    assert _chosen(select_smooth(*args, 0.5)[0], Tc) == (0, 0, 0, 1, 1, 1)
+    # a frame with no detection in either view breaks the link: no turn is charged across it
+    found[3] = False
+    iou[3:, 1] = 0.82
+    args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found))
+    path = _chosen(select_smooth(*args, 0.5)[0], Tc)
+    assert path[:3] == (0, 0, 0) and path[4:] == (1, 1), path
