@@ -81,8 +81,9 @@ class TrackConfig:
     of frame by frame (used by the neighbour rounds too): a flip is then taken only where the
     silhouettes clearly ask for it. 0: per frame (:func:`_select`); sweeps: then this many
     sequential passes through the clip, alternately forwards and backwards (:func:`_sweep`), each
-    refining the pose kept at the frame before against the next frame: a pose right in some
-    frames reaches all of them (the neighbour rounds reach one frame further per round)."""
+    refining the pose kept at the frame before, moved by how far the triangulated centre of the
+    two detection boxes moved, against the next frame: a pose right in some frames reaches all
+    of them (the neighbour rounds reach one frame further per round, unmoved)."""
 
     refine: RefineConfig = field(default_factory=RefineConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -202,20 +203,27 @@ def _joint_refine(T_init, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, T_c2_c1, cfg: 
     return T, ious
 
 
+def _ray(o: ViewObs):
+    """Camera-frame direction (z = 1) through the centre of the view's detection box."""
+    cu, cv = 0.5 * (o.bbox[0] + o.bbox[2]), 0.5 * (o.bbox[1] + o.bbox[3])
+    return jnp.array([(cu - o.cam[2]) / o.cam[0], (cv - o.cam[3]) / o.cam[1], 1.0])
+
+
+def _box_centre(o1: ViewObs, o2: ViewObs, T_c1_c2):
+    """The point (camera 1) nearest the rays through both detection boxes' centres and whether it
+    is usable (rays not parallel, the tool found in both views): ``(p (3,), ok)``."""
+    p, ok = stereo.triangulate_midpoint(jnp.zeros(3), _ray(o1), T_c1_c2[:3, 3], T_c1_c2[:3, :3] @ _ray(o2))
+    return p, ok & o1.found & o2.found
+
+
 def _joint_hypotheses(mesh_c: Mesh, o1: ViewObs, o2: ViewObs, rotations, T_c1_c2, cfg: TrackConfig):
     """Stereo initialisation: the tool centre triangulated from the two boxes' centres (midpoint
     of the rays), every rotation hypothesis placed there and scored by the summed IoU in both
     views; the ``joint_top_k`` best, refined jointly at the coarse size. Returns ``(K, 4, 4)``."""
     rc = cfg.refine
     S = rc.coarse_size
-
-    def ray(o):
-        cu, cv = 0.5 * (o.bbox[0] + o.bbox[2]), 0.5 * (o.bbox[1] + o.bbox[3])
-        return jnp.array([(cu - o.cam[2]) / o.cam[0], (cv - o.cam[3]) / o.cam[1], 1.0])
-
-    d2 = T_c1_c2[:3, :3] @ ray(o2)
-    p, ok = stereo.triangulate_midpoint(jnp.zeros(3), ray(o1), T_c1_c2[:3, 3], d2)
-    p = jnp.where(ok, p, ray(o1) * o1.cam[0] * mesh_c.diameter / jnp.maximum(o1.bbox[2] - o1.bbox[0], 2.0))
+    p, ok = _box_centre(o1, o2, T_c1_c2)
+    p = jnp.where(ok, p, _ray(o1) * o1.cam[0] * mesh_c.diameter / jnp.maximum(o1.bbox[2] - o1.bbox[0], 2.0))
     c_obj = 0.5 * (mesh_c.verts.min(0) + mesh_c.verts.max(0))
     poses = jax.vmap(lambda R: geo.make_pose(R, p - R @ c_obj))(rotations)
     T_c2_c1 = geo.pose_inverse(T_c1_c2)
@@ -304,7 +312,8 @@ def select_smooth(T_c, iou_c, found, weight: float):
 
 def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, T_c2_c1, cfg: TrackConfig, reverse=False):
     """One sequential pass through the clip (backwards if ``reverse``): at each frame the pose kept
-    at the frame before is refined jointly against this frame and kept instead of this frame's
+    at the frame before, translated by the move of the stereo box centre (:func:`_box_centre`)
+    between the two frames where both are usable, is refined jointly against this frame and kept instead of this frame's
     selection ``T_s (T, 4, 4)`` (IoUs ``iou_s (T, 2)``) if it scores better (summed IoU, less
     ``axis_smoothing`` x the z-axis turn from the frame before / pi); a pose found anywhere thus
     reaches every frame, not only the neighbours (across frames without the tool too). Returns the propagated poses and their IoUs
@@ -316,18 +325,26 @@ def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, T_c2_c1, c
         u = jnp.sum(jnp.where(f, iou, 0.0)) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
         return jnp.where(jnp.all(jnp.isfinite(T)), u, -1e3)
 
+    T_c1_c2 = geo.pose_inverse(T_c2_c1)
+    box, box_ok = jax.vmap(_box_centre, in_axes=(0, 0, None))(o1, o2, T_c1_c2)
+
     def step(carry, xs):
-        T_prev, has_prev = carry  # the pose kept at the last frame that saw the tool
-        T_k, iou_k, a, b, f, seen_t = xs
-        T_p, iou_p = _joint_refine(T_prev, mesh_f, a, b, T_c2_c1, cfg)
+        T_prev, has_prev, b_prev, ok_prev = carry  # the pose kept at the last frame that saw the tool
+        T_k, iou_k, a, b, f, seen_t, b_t, ok_t = xs
+        # started where the detections moved to (the tool can move ~0.4 of its length a frame)
+        shift = jnp.where(ok_prev & ok_t, b_t - b_prev, 0.0)
+        T_start = T_prev.at[:3, 3].add(shift)
+        T_p, iou_p = _joint_refine(T_start, mesh_f, a, b, T_c2_c1, cfg)
         link = has_prev.astype(jnp.float32)
         take = gain(T_p, iou_p, f, T_prev, link) > gain(T_k, iou_k, f, T_prev, link)
         T_keep = jnp.where(take, T_p, T_k)
         # a frame without the tool in either view passes the last pose on unchanged
-        return (jnp.where(seen_t, T_keep, T_prev), has_prev | seen_t), (T_p, iou_p)
+        carry = (jnp.where(seen_t, T_keep, T_prev), has_prev | seen_t, jnp.where(seen_t, b_t, b_prev),
+                 jnp.where(seen_t, ok_t, ok_prev))
+        return carry, (T_p, iou_p)
 
-    xs = (T_s, iou_s, o1, o2, found, seen)
-    init = (T_s[-1] if reverse else T_s[0], jnp.array(False))
+    xs = (T_s, iou_s, o1, o2, found, seen, box, box_ok)
+    init = (T_s[-1] if reverse else T_s[0], jnp.array(False), jnp.zeros(3), jnp.array(False))
     _, (T_p, iou_p) = jax.lax.scan(step, init, xs, reverse=reverse)
     return T_p, iou_p
 

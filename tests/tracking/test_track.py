@@ -178,3 +178,34 @@ def test_select_smooth_rejects_a_short_flip_and_never_a_non_finite_pose():
     args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found))
     path = _chosen(select_smooth(*args, 0.5)[0], Tc)
     assert path[:3] == (0, 0, 0) and path[4:] == (1, 1), path
+
+
+def test_box_centre_triangulates_the_boxes_like_opencv():
+    """The sweeps move a propagated pose by how far the stereo box centre moved: that centre is
+    the point both boxes' centres are projections of. Reference: cv2.triangulatePoints on the
+    two boxes' centres with the rig's projection matrices; a box missing in a view is not usable."""
+    import cv2
+
+    from dreamitate_jax.tracking.refine import make_view_obs
+    from dreamitate_jax.tracking.track import _box_centre
+
+    rig = _rig()
+    T_c1_c2 = np.asarray(rig.T_cam1_cam2, np.float64)
+    p1 = np.array([0.03, -0.02, 0.55])  # camera 1
+    p2 = np.linalg.inv(T_c1_c2)[:3] @ np.append(p1, 1.0)
+    obs = []
+    for cam, p in ((rig.cam1, p1), (rig.cam2, p2)):
+        u, v = cam.fx * p[0] / p[2] + cam.cx, cam.fy * p[1] / p[2] + cam.cy
+        z = np.zeros((4, 4), bool)
+        obs.append(make_view_obs(z, z, np.zeros((4, 4, 3), np.uint8), np.array([u - 7, v - 3, u + 7, v + 3]), True,
+                                 np.array([cam.fx, cam.fy, cam.cx, cam.cy])))
+    p, ok = _box_centre(obs[0], obs[1], jnp.asarray(T_c1_c2, jnp.float32))
+    K = [np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]]) for c in (rig.cam1, rig.cam2)]
+    P1, P2 = K[0] @ np.eye(4)[:3], K[1] @ np.linalg.inv(T_c1_c2)[:3]
+    c = [0.5 * (o.bbox[:2] + o.bbox[2:]) for o in obs]
+    X = cv2.triangulatePoints(P1, P2, np.asarray(c[0], np.float64)[:, None], np.asarray(c[1], np.float64)[:, None])
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(p), X[:3, 0] / X[3, 0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(p), p1, atol=1e-4)
+    lost = obs[1]._replace(found=jnp.asarray(False))
+    assert not bool(_box_centre(obs[0], lost, jnp.asarray(T_c1_c2, jnp.float32))[1])
