@@ -256,11 +256,17 @@ def _turns_about_z(angles_deg) -> np.ndarray:
     return T.astype(np.float32)
 
 
+def _fit(T, iou, found):
+    """A candidate's score: its IoUs ``iou (..., 2)`` summed over the views that found the tool
+    (``found (..., 2)``); -1e3 for a non-finite pose ``T (..., 4, 4)`` (never chosen over a finite one)."""
+    u = jnp.sum(jnp.where(found, iou, 0.0), -1)
+    return jnp.where(jnp.all(jnp.isfinite(T), (-1, -2)), u, -1e3)
+
+
 def _select(T_c, iou_c, found):
     """Per frame, the candidate ``(T, C, 4, 4)`` with the highest IoU ``(T, C, 2)`` summed over
     the views that found the tool (a non-finite candidate never); returns ``(T (T, 4, 4), iou (T, 2))``."""
-    u = jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1)
-    best = jnp.argmax(jnp.where(jnp.all(jnp.isfinite(T_c), (-1, -2)), u, -1.0), -1)
+    best = jnp.argmax(_fit(T_c, iou_c, found[:, None, :]), -1)
     return (jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0],
             jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
 
@@ -283,7 +289,7 @@ def select_smooth(T_c, iou_c, found, weight: float):
     candidate is never chosen where a finite one exists. Returns ``(T (T, 4, 4), iou (T, 2))``
     like :func:`_select`; with ``weight = 0`` the same choice."""
     finite = jnp.all(jnp.isfinite(T_c), (-1, -2))
-    u = jnp.where(finite, jnp.sum(jnp.where(found[:, None, :], iou_c, 0.0), -1), -1e3)  # (T, C)
+    u = _fit(T_c, iou_c, found[:, None, :])  # (T, C)
     z = jnp.where(finite[..., None], T_c[..., :3, 2], 0.0)
     z = z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-9)
     cos = jnp.clip(jnp.einsum("tik,tjk->tij", z[:-1], z[1:]), -1.0, 1.0)  # (T-1, C, C)
@@ -310,23 +316,22 @@ def select_smooth(T_c, iou_c, found, weight: float):
             jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
 
 
-def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, T_c2_c1, cfg: TrackConfig, reverse=False):
-    """One sequential pass through the clip (backwards if ``reverse``): at each frame the pose kept
-    at the frame before, translated by the move of the stereo box centre (:func:`_box_centre`)
-    between the two frames where both are usable, is refined jointly against this frame and kept instead of this frame's
-    selection ``T_s (T, 4, 4)`` (IoUs ``iou_s (T, 2)``) if it scores better (summed IoU, less
-    ``axis_smoothing`` x the z-axis turn from the frame before / pi); a pose found anywhere thus
-    reaches every frame, not only the neighbours (across frames without the tool too). Returns the propagated poses and their IoUs
-    ``(T, 4, 4), (T, 2)`` (candidates for the final selection)."""
+def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, box, box_ok, T_c2_c1, cfg: TrackConfig,
+           reverse=False):
+    """One sequential pass through the clip (backwards if ``reverse``).
+
+    At each frame, the pose kept at the frame before is moved by how far the stereo box centre
+    moved between the two frames (``box (T, 3)``, where both are usable, ``box_ok (T,)``;
+    :func:`_box_centre`), refined jointly against this frame, and kept instead of this frame's
+    selection ``T_s (T, 4, 4)`` (IoUs ``iou_s (T, 2)``) if it scores better: summed IoU less
+    ``axis_smoothing`` x the z-axis turn from the frame before / pi. A pose found anywhere thus
+    reaches every frame, not only the neighbours (across frames without the tool too). Returns
+    the propagated poses and their IoUs ``(T, 4, 4), (T, 2)``: candidates for the final selection."""
     seen = jnp.any(found, -1)
 
     def gain(T, iou, f, T_prev, link):
         cos = jnp.clip(jnp.dot(T[:3, 2], T_prev[:3, 2]), -1.0, 1.0)
-        u = jnp.sum(jnp.where(f, iou, 0.0)) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
-        return jnp.where(jnp.all(jnp.isfinite(T)), u, -1e3)
-
-    T_c1_c2 = geo.pose_inverse(T_c2_c1)
-    box, box_ok = jax.vmap(_box_centre, in_axes=(0, 0, None))(o1, o2, T_c1_c2)
+        return _fit(T, iou, f) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
 
     def step(carry, xs):
         T_prev, has_prev, b_prev, ok_prev = carry  # the pose kept at the last frame that saw the tool
@@ -392,8 +397,11 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
             nb = jnp.stack([jnp.concatenate([T_s[:1], T_s[:-1]]), jnp.concatenate([T_s[1:], T_s[-1:]])], 1)
             T_n, iou_n = joint(nb, mesh_f, o1, o2, T_c2_c1, cfg)
             T_c, iou_c = jnp.concatenate([T_c, T_n], 1), jnp.concatenate([iou_c, iou_n], 1)
+        if cfg.sweeps:
+            box, box_ok = jax.vmap(_box_centre, in_axes=(0, 0, None))(o1, o2, T_c1_c2)
         for k in range(cfg.sweeps):
-            T_n, iou_n = _sweep(*select(T_c, iou_c), mesh_f, o1, o2, found, T_c2_c1, cfg, reverse=k % 2 == 1)
+            T_n, iou_n = _sweep(*select(T_c, iou_c), mesh_f, o1, o2, found, box, box_ok, T_c2_c1, cfg,
+                                reverse=k % 2 == 1)
             T_c, iou_c = jnp.concatenate([T_c, T_n[:, None]], 1), jnp.concatenate([iou_c, iou_n[:, None]], 1)
         T_fused, ious = select(T_c, iou_c)
     elif cfg.fusion == "midpoint":
