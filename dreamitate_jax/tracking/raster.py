@@ -26,7 +26,7 @@ Memory is bounded by chunking over pixel tiles with ``lax.map``: one tile materi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +44,7 @@ __all__ = [
     "crop_pixel_centers",
     "crop_image",
     "render",
+    "contour_edge_count",
 ]
 
 
@@ -64,6 +65,11 @@ class RasterConfig:
       tessellated one many), which moves its 0.5 level outwards by up to ``s log k`` and makes
       the render of a thin tool fatter the softer it is; "contour" keeps the 0.5 level on the
       true boundary for any sigma, which is what the tracker fits.
+    max_edges: "contour" only: the pixels' distances are taken to at most this many edges, the
+      active contour edges first (a mesh's contour is ~10% of its edges: at most 14% for the
+      four tools, 100-400 faces, 2,000 poses; :func:`contour_edge_count`). ``None``: all edges.
+      When more edges are active than kept, inside/outside stays exact and only the soft
+      distance near a dropped edge is too large.
     """
 
     size: int = 64
@@ -72,6 +78,7 @@ class RasterConfig:
     bg_eps: float = 1e-3
     with_color: bool = True
     aggregation: str = "prod"
+    max_edges: Optional[int] = None
 
 
 class Crop(NamedTuple):
@@ -181,7 +188,7 @@ def _edge_terms(px, py, ax, ay, il, D, E, G):
     return dx * dx + dy * dy
 
 
-def _contour_edges(mesh: Mesh, tri, fs, delta: float = 0.5):
+def _contour_edges(mesh: Mesh, tri, fs, delta: float = 0.5, max_edges: Optional[int] = None):
     """Per-edge setup of the silhouette contour at this pose.
 
     An edge is a contour edge when its two faces face opposite ways in the projection (or it
@@ -201,17 +208,53 @@ def _contour_edges(mesh: Mesh, tri, fs, delta: float = 0.5):
     L = jnp.sqrt(ex * ex + ey * ey + 1e-12)
     nx, ny = -ey / L, ex / L
     mx, my = 0.5 * (p0[:, 0] + p1[:, 0]), 0.5 * (p0[:, 1] + p1[:, 1])
-    qx = jnp.concatenate([mx + delta * nx, mx - delta * nx])[:, None, None]
-    qy = jnp.concatenate([my + delta * ny, my - delta * ny])[:, None, None]
-    w = fs["A"] * qx + fs["B"] * qy + fs["C"]  # (2E, F, 3)
-    covered = jnp.any((jnp.min(w, -1) >= 0.0) & (fs["area"] > 1e-9)[None], -1)
+    qx = jnp.concatenate([mx + delta * nx, mx - delta * nx])
+    qy = jnp.concatenate([my + delta * ny, my - delta * ny])
+    covered = _covered(qx, qy, fs)  # (2E,)
     n_e = ex.shape[0]
     external = ~(covered[:n_e] & covered[n_e:])
     active = jax.lax.stop_gradient(contour & external)
     il = 1.0 / jnp.maximum(ex * ex + ey * ey, 1e-12)
     D, E = ex * il, ey * il
     G = -(p0[:, 0] * ex + p0[:, 1] * ey) * il
-    return dict(ax=p0[:, 0], ay=p0[:, 1], il=il, D=D, E=E, G=G, active=active)
+    es = dict(ax=p0[:, 0], ay=p0[:, 1], il=il, D=D, E=E, G=G, active=active)
+    if max_edges is not None and max_edges < n_e:
+        # the active edges first (lowest index first among equals), the rest dropped
+        _, keep = jax.lax.top_k(active.astype(jnp.float32) - jnp.arange(n_e) / (2.0 * n_e), int(max_edges))
+        es = {k: v[keep] for k, v in es.items()}
+    return es
+
+
+_EDGE_KEYS = ("ax", "ay", "il", "D", "E", "G")
+
+
+def _covered(px, py, fs):
+    """Whether each point ``(px, py) (P,)`` lies in some non-degenerate face of ``fs``: ``(P,)``.
+    The three edge functions are formed as separate ``(P, F)`` arrays (a trailing axis of 3
+    and a min over it made XLA's CPU code ~8x slower); no derivatives flow through it."""
+    px, py = jax.lax.stop_gradient(px)[:, None], jax.lax.stop_gradient(py)[:, None]
+    A, B, C = (jax.lax.stop_gradient(fs[k]).T for k in ("A", "B", "C"))  # (3, F)
+    w = [A[k] * px + B[k] * py + C[k] for k in range(3)]
+    return jnp.any((jnp.minimum(jnp.minimum(w[0], w[1]), w[2]) >= 0.0) & (fs["area"] > 1e-9), -1)
+
+
+def _contour_distance(pix, es, inside):
+    """Signed distance ``(P,)`` of pixels ``pix (P, 2)`` to the nearest active contour edge of
+    ``es`` (positive where ``inside (P,)``; +-1e6 when no edge is active).
+
+    The nearest edge is found without derivatives and the distance is then recomputed to that
+    edge alone: the value and every derivative equal those of the minimum over all edges (the
+    derivative of a minimum is that of its argument at the arg-min, ties aside), but forward-mode
+    tangents -- the tracker's Levenberg-Marquardt takes six per step -- cost O(P), not O(P x E)."""
+    px, py = pix[:, 0], pix[:, 1]
+    sg = {k: jax.lax.stop_gradient(es[k]) for k in _EDGE_KEYS}
+    d2e = _edge_terms(jax.lax.stop_gradient(px)[:, None], jax.lax.stop_gradient(py)[:, None],
+                      *(sg[k] for k in _EDGE_KEYS))  # (P, E), no tangents
+    d2e = jnp.where(es["active"][None], d2e, jnp.inf)
+    k = jnp.argmin(d2e, -1)  # (P,)
+    d2 = _edge_terms(px, py, *(es[n][k] for n in _EDGE_KEYS))
+    de = jnp.where(es["active"][k], jnp.sqrt(d2 + 1e-12), 1e6)
+    return jnp.where(inside, de, -de)
 
 
 def _tile_render(pix, fs, es, zinv, zn_lo, zn_hi, colors, bg_rgb, inv_s, cfg: RasterConfig):
@@ -219,21 +262,19 @@ def _tile_render(pix, fs, es, zinv, zn_lo, zn_hi, colors, bg_rgb, inv_s, cfg: Ra
     Returns sil (P,), depth (P,), rgb (P, 3)."""
     px = pix[:, 0][:, None, None]  # (P, 1, 1)
     py = pix[:, 1][:, None, None]
-    w = fs["A"] * px + fs["B"] * py + fs["C"]  # (P, F, 3) oriented edge functions
     nondeg = fs["area"] > 1e-9  # (F,)
-    inside = (jnp.min(w, -1) >= 0.0) & nondeg  # (P, F)
     need_face_sd = cfg.aggregation == "prod" or cfg.with_color
     if need_face_sd:
+        w = fs["A"] * px + fs["B"] * py + fs["C"]  # (P, F, 3) oriented edge functions
+        inside = (jnp.min(w, -1) >= 0.0) & nondeg  # (P, F)
         d2 = _edge_terms(px, py, fs["ax"], fs["ay"], fs["il"], fs["D"], fs["E"], fs["G"])
         dist = jnp.sqrt(jnp.min(d2, -1) + 1e-12)  # (P, F) distance to the face's boundary
         sd = jnp.where(inside, dist, -dist) * inv_s  # signed distance / softness
     if cfg.aggregation == "prod":
         sil = -jnp.expm1(-jnp.sum(jax.nn.softplus(sd), axis=-1))  # 1 - prod(1 - sigmoid(sd))
     else:  # sigmoid of the signed distance to the silhouette's external contour
-        d2e = _edge_terms(px[..., 0], py[..., 0], es["ax"], es["ay"], es["il"], es["D"], es["E"], es["G"])
-        d2e = jnp.where(es["active"][None], d2e, 1e12)
-        de = jnp.sqrt(jnp.min(d2e, -1) + 1e-12)  # (P,)
-        sil = jax.nn.sigmoid(jnp.where(jnp.any(inside, -1), de, -de) * inv_s)
+        covered = jnp.any(inside, -1) if need_face_sd else _covered(pix[:, 0], pix[:, 1], fs)
+        sil = jax.nn.sigmoid(_contour_distance(pix, es, covered) * inv_s)
     if not cfg.with_color:
         z = jnp.zeros_like(sil)
         return sil, z, jnp.zeros(sil.shape + (3,), sil.dtype)
@@ -280,7 +321,7 @@ def render(mesh: Mesh, T_cam_obj, cam, crop: Crop, sigma, cfg: RasterConfig = Ra
     colors = mesh.face_colors.astype(jnp.float32)
 
     fs = _face_setup(tri)
-    es = _contour_edges(mesh, tri, fs) if cfg.aggregation == "contour" else None
+    es = _contour_edges(mesh, tri, fs, max_edges=cfg.max_edges) if cfg.aggregation == "contour" else None
 
     def one(p):
         return _tile_render(p, fs, es, zinv, zn_lo, zn_hi, colors, bg, inv_s, cfg)
@@ -293,3 +334,11 @@ def render(mesh: Mesh, T_cam_obj, cam, crop: Crop, sigma, cfg: RasterConfig = Ra
     depth = depth.reshape(-1)[:P].reshape(S, S)
     rgb = rgb.reshape(-1, 3)[:P].reshape(S, S, 3)
     return Render(sil=sil, depth=depth, rgb=rgb)
+
+
+def contour_edge_count(mesh: Mesh, T_cam_obj, cam):
+    """How many of ``mesh``'s edges are active contour edges (``aggregation="contour"``) at pose
+    ``T_cam_obj (4, 4)`` seen by ``cam``: ``()`` int32 (what ``RasterConfig.max_edges`` must cover)."""
+    uv, _ = project_verts(_to_cam(mesh, T_cam_obj), cam)
+    tri = uv[mesh.faces]
+    return jnp.sum(_contour_edges(mesh, tri, _face_setup(tri))["active"].astype(jnp.int32))

@@ -22,7 +22,7 @@ other non-tool foreground: unknown pixels do not vote), the image's chromaticity
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -65,7 +65,9 @@ class RefineConfig:
     crop_margin: crop side / box side.
     hyp_batch: hypotheses rendered at once (memory bound of the scoring).
     tile: pixels per rasteriser chunk; aggregation: the rasteriser's silhouette aggregation
-      ("contour" keeps the soft boundary on the true one, see ``RasterConfig``).
+      ("contour" keeps the soft boundary on the true one, see ``RasterConfig``);
+      max_contour_edges: ``RasterConfig.max_edges`` of every render (``None``: all edges; the
+      tracker sets it per mesh, ``TrackConfig.contour_edge_margin``).
     lm_lambda0: initial Marquardt damping; max_step_rel / max_step_rot: trust region of one LM
       step (translation as a fraction of the mesh diameter, rotation in rad).
     """
@@ -87,6 +89,7 @@ class RefineConfig:
     aggregation: str = "contour"
     max_step_rel: float = 0.1
     max_step_rot: float = 0.15
+    max_contour_edges: Optional[int] = None
 
 
 class ViewObs(NamedTuple):
@@ -181,7 +184,8 @@ def crop_obs(obs: ViewObs, crop: Crop, size: int, with_color: bool) -> CropObs:
 
 
 def _rcfg(cfg: RefineConfig, size: int, color: bool) -> RasterConfig:
-    return RasterConfig(size=size, tile=min(cfg.tile, size * size), with_color=color, aggregation=cfg.aggregation)
+    return RasterConfig(size=size, tile=min(cfg.tile, size * size), with_color=color, aggregation=cfg.aggregation,
+                        max_edges=cfg.max_contour_edges)
 
 
 def _chroma_mesh(mesh: Mesh) -> Mesh:

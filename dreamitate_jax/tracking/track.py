@@ -27,7 +27,7 @@ returned, never silently passed off as good).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import NamedTuple, Optional
 
@@ -39,7 +39,7 @@ from .. import geometry as geo
 from .. import stereo
 from .detect import DetectConfig, detect_video
 from .mesh import Mesh, decimate
-from .raster import crop_from_bbox
+from .raster import contour_edge_count, crop_from_bbox
 from .refine import (
     RefineConfig,
     ViewObs,
@@ -55,7 +55,7 @@ from .refine import (
 )
 
 __all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo", "track_inputs",
-           "select_smooth"]
+           "select_smooth", "contour_edge_budget"]
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,11 @@ class TrackConfig:
     sequential passes through the clip, alternately forwards and backwards (:func:`_sweep`), each
     refining the pose kept at the frame before, moved by how far the triangulated centre of the
     two detection boxes moved, against the next frame: a pose right in some frames reaches all
-    of them (the neighbour rounds reach one frame further per round, unmoved)."""
+    of them (the neighbour rounds reach one frame further per round, unmoved);
+    contour_edge_margin: where ``refine.max_contour_edges`` is None, :func:`track_inputs` sets it
+    to this many times the most active contour edges either mesh shows over the rotation
+    hypotheses (:func:`contour_edge_budget`): each render then measures distances to that many
+    edges instead of all (~2x faster at 200 faces). 0: all edges."""
 
     refine: RefineConfig = field(default_factory=RefineConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -100,6 +104,7 @@ class TrackConfig:
     flip_hypotheses: bool = False
     axis_smoothing: float = 0.0
     sweeps: int = 0
+    contour_edge_margin: float = 2.0
 
 
 class TrackResult(NamedTuple):
@@ -429,6 +434,30 @@ def prepare_meshes(mesh: Mesh, cfg: TrackConfig):
     return decimate(mesh, cfg.coarse_faces), decimate(mesh, cfg.fine_faces)
 
 
+@jax.jit
+def _max_contour_edges(mesh: Mesh, rotations):
+    """The most active contour edges of ``mesh`` over ``rotations (N, 3, 3)``, each seen from 3
+    and 12 diameters away (strong and weak perspective), the mesh ~100 px across."""
+    c_obj = 0.5 * (mesh.verts.min(0) + mesh.verts.max(0))
+
+    def count(R, dist):
+        z = dist * mesh.diameter
+        cam = jnp.stack([100.0 * dist, 100.0 * dist, 0.0, 0.0])
+        return contour_edge_count(mesh, geo.make_pose(R, jnp.array([0.0, 0.0, z]) - R @ c_obj), cam)
+
+    return jnp.maximum(jnp.max(jax.vmap(count, (0, None))(rotations, 3.0)),
+                       jnp.max(jax.vmap(count, (0, None))(rotations, 12.0)))
+
+
+def contour_edge_budget(meshes, rotations, margin: float) -> int:
+    """``RefineConfig.max_contour_edges`` for ``meshes`` (the scoring and refinement meshes):
+    ``margin`` times the most active contour edges any of them shows over ``rotations``, rounded
+    up to a multiple of 8 (at most all the edges of the largest)."""
+    n = max(int(_max_contour_edges(m, rotations)) for m in meshes)
+    n_max = max(int(m.edge_faces.shape[0]) for m in meshes)
+    return int(min(n_max, 8 * -(-int(np.ceil(margin * max(n, 1))) // 8)))
+
+
 def track_stereo_video(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, *, config: Optional[TrackConfig] = None,
                        background1=None, background2=None, meshes=None) -> TrackResult:
     """Track ``mesh`` through a stereo clip.
@@ -474,4 +503,7 @@ def track_inputs(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, cfg: TrackCon
         cam=np.stack([np.broadcast_to(c, (T_len, 4)) for c in cams]),
     )
     rotations = jnp.asarray(super_fibonacci_rotations(cfg.refine.n_hypotheses))
+    if cfg.refine.max_contour_edges is None and cfg.contour_edge_margin > 0:
+        k = contour_edge_budget((mesh_c, mesh_f), rotations, cfg.contour_edge_margin)
+        cfg = replace(cfg, refine=replace(cfg.refine, max_contour_edges=k))
     return mesh_c, mesh_f, obs, rotations, rig, cfg

@@ -146,3 +146,57 @@ def test_pose_gradients_vs_central_differences(agg):
     # (2 of 3 others tried) finite differences then disagree with the gradient. "prod" agrees.
     tol = 0.03 if agg == "prod" else 0.06
     np.testing.assert_allclose(g, fd, rtol=tol, atol=tol * np.abs(fd).max())
+
+
+def _brute_contour_sil(mesh, T, crop, S, sigma):
+    """The contour silhouette with the distance taken as the plain minimum over every active
+    contour edge (the definition; JAX differentiates the min itself) and inside/outside from a
+    per-face point-in-triangle test."""
+    from dreamitate_jax.tracking import raster as R
+
+    uv, _ = R.project_verts(R._to_cam(mesh, T), CAM)
+    tri = uv[mesh.faces]
+    fs = R._face_setup(tri)
+    es = R._contour_edges(mesh, tri, fs)
+    pix = R.crop_pixel_centers(crop, S).reshape(-1, 2)
+    px, py = pix[:, :1], pix[:, 1:]
+    t = jnp.clip(es["D"] * px + es["E"] * py + es["G"], 0.0, 1.0)
+    ex, ey = es["D"] / es["il"], es["E"] / es["il"]
+    d2 = (px - es["ax"] - t * ex) ** 2 + (py - es["ay"] - t * ey) ** 2
+    d = jnp.sqrt(jnp.min(jnp.where(es["active"][None], d2, 1e12), -1) + 1e-12)
+    w = fs["A"] * px[..., None] + fs["B"] * py[..., None] + fs["C"]  # (P, F, 3)
+    inside = jnp.any(jnp.all(w >= 0, -1) & (fs["area"] > 1e-9), -1)
+    return jax.nn.sigmoid(jnp.where(inside, d, -d) / (sigma * crop.scale)).reshape(S, S)
+
+
+def test_contour_nearest_edge_and_edge_budget_match_the_plain_minimum():
+    """The renderer finds the nearest contour edge without derivatives and differentiates the
+    distance to it alone, and may keep only ``max_edges`` edges: the silhouette and its forward-
+    mode Jacobian (what the tracker's LM uses) equal those of the plain minimum over all edges;
+    with fewer edges kept than are active, inside/outside is unchanged and the soft distance
+    only grows (the silhouette moves towards 1 inside and 0 outside)."""
+    from dreamitate_jax.tracking.raster import contour_edge_count
+
+    mesh, T = _tool(), _pose()
+    S, sigma = 40, 1.0
+    crop = crop_from_bbox(projected_bbox(mesh, T, CAM), S, 1.3)
+    n_active = int(contour_edge_count(mesh, T, CAM))
+    n_edges = int(mesh.edge_faces.shape[0])
+    assert 4 <= n_active < n_edges, (n_active, n_edges)
+
+    def sil(xi, k):
+        cfg = RasterConfig(size=S, tile=S * S, with_color=False, aggregation="contour", max_edges=k)
+        return render(mesh, apply_increment(T, xi), CAM, crop, sigma, cfg).sil
+
+    xi0 = jnp.zeros(6)
+    ref = np.asarray(_brute_contour_sil(mesh, T, crop, S, sigma))
+    J_ref = np.asarray(jax.jacfwd(lambda xi: _brute_contour_sil(mesh, apply_increment(T, xi), crop, S, sigma))(xi0))
+    assert np.abs(J_ref).max() > 1.0
+    for k in (None, n_active):
+        np.testing.assert_allclose(np.asarray(sil(xi0, k)), ref, atol=1e-5)
+        J = np.asarray(jax.jacfwd(lambda xi: sil(xi, k))(xi0))
+        np.testing.assert_allclose(J, J_ref, atol=1e-3 * np.abs(J_ref).max())
+    few = np.asarray(sil(xi0, n_active - 3))
+    assert np.array_equal(few > 0.5, ref > 0.5)
+    assert np.all(few[ref > 0.5] >= ref[ref > 0.5] - 1e-6) and np.all(few[ref < 0.5] <= ref[ref < 0.5] + 1e-6)
+    assert np.abs(few - ref).max() > 1e-3  # some edge was dropped

@@ -209,3 +209,32 @@ def test_box_centre_triangulates_the_boxes_like_opencv():
     np.testing.assert_allclose(np.asarray(p), p1, atol=1e-4)
     lost = obs[1]._replace(found=jnp.asarray(False))
     assert not bool(_box_centre(obs[0], lost, jnp.asarray(T_c1_c2, jnp.float32))[1])
+
+
+@pytest.mark.parametrize("tool", ["pusher", "scooper", "brush", "gripper_left"])
+def test_contour_edge_budget_covers_the_tools_seen_anywhere(tool):
+    """The edge budget the tracker sets per mesh (from the rotation hypotheses seen at two fixed
+    distances) covers the active contour edges at random poses across the paper rig's image,
+    near and far, for each tool at both face budgets of the small-frame settings; and it is
+    well below all the edges (what makes it pay)."""
+    import jax
+
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking.mesh import decimate, load_mesh
+    from dreamitate_jax.tracking.raster import contour_edge_count
+    from dreamitate_jax.tracking.track import contour_edge_budget
+
+    rng = np.random.default_rng(3)
+    mesh = load_mesh(tools.tool_mesh_path(tool), "m")
+    meshes = (decimate(mesh, 100), decimate(mesh, 200))
+    k = contour_edge_budget(meshes, jnp.asarray(super_fibonacci_rotations(256)), 2.0)
+    cam = StereoRig.paper_default().crop_resize(192, 112).cam1
+    K = np.array([cam.fx, cam.fy, cam.cx, cam.cy], np.float32)
+    q = rng.normal(size=(500, 4))
+    R = geo.quat_to_matrix(jnp.asarray(q / np.linalg.norm(q, axis=1, keepdims=True), jnp.float32))
+    z = rng.uniform(0.3, 1.2, 500)
+    t = np.stack([rng.uniform(-0.4, 0.4, 500) * z, rng.uniform(-0.3, 0.3, 500) * z, z], -1)
+    Ts = jax.vmap(geo.make_pose)(R, jnp.asarray(t, jnp.float32))
+    count = jax.jit(lambda m: jnp.max(jax.vmap(lambda T: contour_edge_count(m, T, K))(Ts)))
+    worst = max(int(count(m)) for m in meshes)
+    assert worst <= k < max(int(m.edge_faces.shape[0]) for m in meshes) // 2, (worst, k)
