@@ -124,6 +124,9 @@ _DELEGATED = {"train-video": ".video.train_cli", "collect": ".collect", "evaluat
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from .jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()  # $DREAMITATE_JAX_CACHE (0: off); train-video's --compilation-cache wins
     if argv and argv[0] in _DELEGATED:  # commands with their own parsers
         import importlib
 

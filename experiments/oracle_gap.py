@@ -122,6 +122,9 @@ def main(argv=None):
     p.add_argument("--size", default="192x112")
     p.add_argument("--out", default="out/oracle_gap")
     a = p.parse_args(argv)
+    from dreamitate_jax.jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()  # the tracker compiles for ~1 min on a CPU; reruns load it
     W, H = (int(v) for v in a.size.split("x"))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

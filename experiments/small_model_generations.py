@@ -65,6 +65,9 @@ def main(argv=None) -> int:
     p.add_argument("--strips", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
+    from dreamitate_jax.jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()  # the tracker compiles for ~1 min on a CPU; reruns load it
 
     import cv2
     import jax

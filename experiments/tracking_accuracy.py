@@ -175,6 +175,9 @@ def main(argv=None):
     ap.add_argument("--fine-size", type=int, default=96)
     ap.add_argument("--out", default="out/tracking_accuracy.json")
     args = ap.parse_args(argv)
+    from dreamitate_jax.jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()  # the tracker compiles for ~1 min on a CPU; reruns load it
     os.environ.setdefault("MUJOCO_GL", "osmesa")
 
     from dreamitate_jax.sim.tools import tool_mesh as sim_tool_mesh, tool_spec
