@@ -327,7 +327,7 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     backward pass that carry each frame's pose to the next (``flip_hypotheses``,
     ``axis_smoothing``, ``sweeps``); without them 2 of the 32 test clips (as the loader packs them) and 4 of
     their VAE round trips ended ~15 cm off, flagged valid; with them all 32 clips end within
-    6 mm and those 4 round trips within 8 mm (experiments/RESULTS.md, session 14). Larger
+    6 mm and all 32 round trips within 15 mm (experiments/RESULTS.md, sessions 14-15). Larger
     frames: the tracker's defaults."""
     from ..tracking.refine import RefineConfig
     from ..tracking.track import TrackConfig
