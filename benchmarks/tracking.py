@@ -103,9 +103,15 @@ def main(argv=None):
     compiled = lowered.compile()
     t_compile = time.time() - t0
     print(f"compiled in {t_compile:.1f} s", flush=True)
+    try:  # XLA's own figure for the program's scratch memory (None where the backend gives none)
+        temp_gb = compiled.memory_analysis().temp_size_in_bytes / 1e9
+    except Exception:  # noqa: BLE001 -- an optional diagnostic
+        temp_gb = None
+    edges = inputs[-1].refine.max_contour_edges
     if args.compile_only:
         out = {"device": str(jax.devices()[0]), "frames": n, "size": [W, H], "hypotheses": rc.n_hypotheses,
-               "fine_size": rc.fine_size, "lower_s": t_lower, "compile_s": t_compile}
+               "fine_size": rc.fine_size, "lower_s": t_lower, "compile_s": t_compile, "temp_gb": temp_gb,
+               "contour_edges": edges}
         print(json.dumps(out, indent=1))
         return 0
 
@@ -135,6 +141,7 @@ def main(argv=None):
         "tool": args.tool if args.renderer == "mujoco" else "painter_tool", "fusion": args.fusion,
         "faces_coarse_fine": [meshes[0].num_faces, meshes[1].num_faces], "hypotheses": rc.n_hypotheses,
         "fine_size": rc.fine_size, "render_s": t_render, "lower_s": t_lower, "compile_s": t_compile,
+        "temp_gb": temp_gb, "contour_edges": edges,
         "first_call_s": t_first,
         "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
         "valid": int(np.asarray(res.valid).sum()),
