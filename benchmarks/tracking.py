@@ -136,6 +136,11 @@ def main(argv=None):
     te = np.asarray(translation_error_mm(res.T_cam1_tool, T_gt))
     re_m = np.asarray(rotation_error_deg(res.T_cam1_tool_midpoint, T_gt))
     te_m = np.asarray(translation_error_mm(res.T_cam1_tool_midpoint, T_gt))
+    # modulo the tool's exact visual symmetries (the brush and the pusher: 180 deg about an axis)
+    sym = [jnp.asarray(np.block([[S, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]), jnp.float32)
+           for S in TA.symmetries(mesh)]
+    re_s = np.min([np.asarray(rotation_error_deg(res.T_cam1_tool, T_gt @ S)) for S in sym], 0)
+    re_ms = np.min([np.asarray(rotation_error_deg(res.T_cam1_tool_midpoint, T_gt @ S)) for S in sym], 0)
     out = {
         "device": str(jax.devices()[0]), "frames": n, "images": 2 * n, "size": [W, H], "renderer": args.renderer,
         "tool": args.tool if args.renderer == "mujoco" else "painter_tool", "fusion": args.fusion,
@@ -146,8 +151,11 @@ def main(argv=None):
         "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
         "valid": int(np.asarray(res.valid).sum()),
         "fused_re_deg_median_p90": [float(np.median(re)), float(np.percentile(re, 90))],
+        "fused_re_sym_deg_median_p90": [float(np.median(re_s)), float(np.percentile(re_s, 90))],
+        "n_symmetries": len(sym),
         "fused_te_mm_median_p90": [float(np.median(te)), float(np.percentile(te, 90))],
         "midpoint_re_deg_median_p90": [float(np.median(re_m)), float(np.percentile(re_m, 90))],
+        "midpoint_re_sym_deg_median_p90": [float(np.median(re_ms)), float(np.percentile(re_ms, 90))],
         "midpoint_te_mm_median_p90": [float(np.median(te_m)), float(np.percentile(te_m, 90))],
     }
     print(json.dumps(out, indent=1))

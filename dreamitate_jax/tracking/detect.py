@@ -28,6 +28,8 @@ background), the tool's box and a found flag.
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Sequence
 
@@ -111,13 +113,20 @@ def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.n
     bg = _check_image(background, "background image")
     if img.shape != bg.shape:
         raise ValueError(f"foreground: image {img.shape} and background {bg.shape} differ in shape")
-    a, b = img.astype(np.float32), bg.astype(np.float32)
-    diff = np.abs(a - b).max(-1) > cfg.diff_thresh
+    d = cv2.absdiff(img, bg)
+    diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) > cfg.diff_thresh
+    # the shadow test only where the image changed (a few % of the pixels): numpy's reductions
+    # over a trailing axis of 3 made this 90% of the detection time on whole frames
+    idx = np.flatnonzero(diff)
+    a = img.reshape(-1, 3)[idx].astype(np.float32)
+    b = bg.reshape(-1, 3)[idx].astype(np.float32)
     sa, sb = a.sum(-1) + 1.0, b.sum(-1) + 1.0
     ratio = sa / sb
-    chroma = np.abs(a / sa[..., None] - b / sb[..., None]).max(-1)
+    chroma = np.abs(a / sa[:, None] - b / sb[:, None]).max(-1)
     shadow = (ratio >= cfg.shadow_lo) & (ratio <= cfg.shadow_hi) & (chroma <= cfg.shadow_chroma)
-    return diff & ~shadow
+    out = diff.reshape(-1).copy()
+    out[idx[shadow]] = False
+    return out.reshape(diff.shape)
 
 
 def _kernel(px: int):
@@ -171,8 +180,11 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
             touching = np.zeros(n, bool)
             touching[np.unique(labels[near_hand])] = True
             keep |= touching[1:] & (areas >= cfg.min_area)
-        mask = np.isin(labels, np.nonzero(keep)[0] + 1)
-    found = int(mask.sum()) >= cfg.min_area
+        lut = np.zeros(n, bool)
+        lut[1:] = keep
+        mask = lut[labels]
+    m8 = mask.view(np.uint8)
+    found = cv2.countNonZero(m8) >= cfg.min_area
     if background is not None:
         ignore = fg & ~mask
     else:
@@ -180,21 +192,29 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     if remove_skin:
         ignore |= skin & ~mask  # the hand occludes: unknown, not background
     if found:
-        ys, xs = np.nonzero(mask)
-        bbox = np.array([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5], np.float32)
+        x, y, w, h = cv2.boundingRect(m8)  # of the nonzero pixels
+        bbox = np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
     else:
         bbox = np.array([W / 2 - 0.5, H / 2 - 0.5, W / 2 + 0.5, H / 2 + 0.5], np.float32)
     return Detection(mask=mask, ignore=ignore, bbox=bbox, found=found)
 
 
-def detect_video(frames, background=None, tool_rgb=None, cfg: DetectConfig = DetectConfig()):
+def detect_video(frames, background=None, tool_rgb=None, cfg: DetectConfig = DetectConfig(),
+                 workers: Optional[int] = None):
     """:func:`detect_tool` on every frame of ``frames (T, H, W, 3) uint8``; ``background`` defaults
-    to ``frames[0]``. Returns stacked ``(mask (T,H,W), ignore (T,H,W), bbox (T,4), found (T,))``."""
+    to ``frames[0]``. Returns stacked ``(mask (T,H,W), ignore (T,H,W), bbox (T,4), found (T,))``.
+    Frames are detected on ``workers`` threads (default: up to 8, one per core; OpenCV and most
+    of numpy release the GIL); the result does not depend on it."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(f"detect_video: frames must be (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
     if background is None:
         background = frames[0]
-    dets = [detect_tool(f, background, tool_rgb, cfg) for f in frames]
+    n = min(len(frames), workers if workers is not None else min(8, os.cpu_count() or 1))
+    if n > 1:
+        with ThreadPoolExecutor(n) as ex:
+            dets = list(ex.map(lambda f: detect_tool(f, background, tool_rgb, cfg), frames))
+    else:
+        dets = [detect_tool(f, background, tool_rgb, cfg) for f in frames]
     return (np.stack([d.mask for d in dets]), np.stack([d.ignore for d in dets]),
             np.stack([d.bbox for d in dets]), np.array([d.found for d in dets]))

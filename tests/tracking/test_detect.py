@@ -87,3 +87,32 @@ def test_empty_scene_and_bad_input():
     with pytest.raises(ValueError, match="differ"):
         detect_tool(img, bg[:10])
     assert DetectConfig().cr_range == (133, 173) and DetectConfig().cb_range == (77, 127)
+
+
+def test_foreground_matches_the_per_pixel_formula_and_threads_change_nothing():
+    """The foreground (changed and not a shadow) against the formula written per pixel over the
+    whole image in float64, on random images with darkened (shadow-like) and recoloured patches;
+    and a video detected on 1 and on 4 threads gives the same arrays."""
+    from dreamitate_jax.tracking.detect import foreground_mask
+
+    cfg = DetectConfig()
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        bg = rng.integers(20, 256, (40, 50, 3), dtype=np.uint8)
+        img = bg.astype(np.float64) * rng.uniform(0.3, 1.0, (40, 50, 1))  # shadows of every depth
+        img[rng.uniform(size=(40, 50)) < 0.3] = rng.integers(0, 256, 3)  # changed colours
+        img = np.clip(img + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)
+        a, b = img.astype(np.float64), bg.astype(np.float64)
+        sa, sb = a.sum(-1) + 1.0, b.sum(-1) + 1.0
+        chroma = np.abs(a / sa[..., None] - b / sb[..., None]).max(-1)
+        shadow = (sa / sb >= cfg.shadow_lo) & (sa / sb <= cfg.shadow_hi) & (chroma <= cfg.shadow_chroma)
+        ref = (np.abs(a - b).max(-1) > cfg.diff_thresh) & ~shadow
+        got = foreground_mask(img, bg, cfg)
+        assert 0.05 < ref.mean() < 0.6 and shadow.mean() > 0.05
+        # float32 against float64: only pixels on a threshold may differ
+        assert np.mean(got != ref) < 1e-3, np.mean(got != ref)
+    img, bg = _scene()[:2]
+    frames = np.stack([bg, img, np.roll(img, 7, axis=1), np.roll(img, -5, axis=0)])
+    one, four = detect_video(frames, workers=1), detect_video(frames, workers=4)
+    assert all(np.array_equal(x, y) for x, y in zip(one, four))
+    assert one[3][1:].all()
