@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -31,23 +32,7 @@ from dreamitate_jax.tracking import raster as R  # noqa: E402
 from dreamitate_jax.tracking.mesh import decimate, load_mesh  # noqa: E402
 from dreamitate_jax.tracking.refine import apply_increment, super_fibonacci_rotations  # noqa: E402
 from dreamitate_jax.tracking.track import contour_edge_budget  # noqa: E402
-
-
-def reference_sil(mesh, T, cam, crop, S, sigma):
-    """The contour silhouette, written as the definition: every edge's distance, the plain min."""
-    uv, _ = R.project_verts(R._to_cam(mesh, T), cam)
-    tri = uv[mesh.faces]
-    fs = R._face_setup(tri)
-    es = R._contour_edges(mesh, tri, fs)
-    pix = R.crop_pixel_centers(crop, S).reshape(-1, 2)
-    px, py = pix[:, :1], pix[:, 1:]
-    t = jnp.clip(es["D"] * px + es["E"] * py + es["G"], 0.0, 1.0)
-    ex, ey = es["D"] / es["il"], es["E"] / es["il"]
-    d2 = (px - es["ax"] - t * ex) ** 2 + (py - es["ay"] - t * ey) ** 2
-    d = jnp.sqrt(jnp.min(jnp.where(es["active"][None], d2, 1e12), -1) + 1e-12)
-    w = fs["A"] * px[..., None] + fs["B"] * py[..., None] + fs["C"]  # (P, F, 3)
-    inside = jnp.any(jnp.all(w >= 0, -1) & (fs["area"] > 1e-9), -1)
-    return jax.nn.sigmoid(jnp.where(inside, d, -d) / (sigma * crop.scale)).reshape(S, S)
+from contour_ref import reference_contour_sil  # noqa: E402  (tests/tracking: the definition)
 
 
 def _best(fn, x, repeats):
@@ -88,7 +73,7 @@ def main(argv=None) -> int:
 
     def ref(T):
         crop = R.crop_from_bbox(R.projected_bbox(mesh, jax.lax.stop_gradient(T), cam), S, 1.3)
-        return reference_sil(mesh, T, cam, crop, S, sigma)
+        return reference_contour_sil(mesh, T, cam, crop, S, sigma)
 
     def lin(f):
         def one(T):

@@ -1,4 +1,7 @@
 """Soft rasteriser vs OpenCV polygon filling, numpy ray casting and finite differences."""
+import sys
+from pathlib import Path
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -10,6 +13,9 @@ from dreamitate_jax import geometry as geo
 from dreamitate_jax.tracking.mesh import make_mesh
 from dreamitate_jax.tracking.raster import Crop, RasterConfig, crop_from_bbox, projected_bbox, render
 from dreamitate_jax.tracking.refine import apply_increment
+
+sys.path.insert(0, str(Path(__file__).parent))
+from contour_ref import reference_contour_sil  # noqa: E402
 
 CAM = np.array([300.0, 300.0, 79.5, 59.5], np.float32)  # fx fy cx cy, 160 x 120 image
 W, H = 160, 120
@@ -148,27 +154,6 @@ def test_pose_gradients_vs_central_differences(agg):
     np.testing.assert_allclose(g, fd, rtol=tol, atol=tol * np.abs(fd).max())
 
 
-def _brute_contour_sil(mesh, T, crop, S, sigma):
-    """The contour silhouette with the distance taken as the plain minimum over every active
-    contour edge (the definition; JAX differentiates the min itself) and inside/outside from a
-    per-face point-in-triangle test."""
-    from dreamitate_jax.tracking import raster as R
-
-    uv, _ = R.project_verts(R._to_cam(mesh, T), CAM)
-    tri = uv[mesh.faces]
-    fs = R._face_setup(tri)
-    es = R._contour_edges(mesh, tri, fs)
-    pix = R.crop_pixel_centers(crop, S).reshape(-1, 2)
-    px, py = pix[:, :1], pix[:, 1:]
-    t = jnp.clip(es["D"] * px + es["E"] * py + es["G"], 0.0, 1.0)
-    ex, ey = es["D"] / es["il"], es["E"] / es["il"]
-    d2 = (px - es["ax"] - t * ex) ** 2 + (py - es["ay"] - t * ey) ** 2
-    d = jnp.sqrt(jnp.min(jnp.where(es["active"][None], d2, 1e12), -1) + 1e-12)
-    w = fs["A"] * px[..., None] + fs["B"] * py[..., None] + fs["C"]  # (P, F, 3)
-    inside = jnp.any(jnp.all(w >= 0, -1) & (fs["area"] > 1e-9), -1)
-    return jax.nn.sigmoid(jnp.where(inside, d, -d) / (sigma * crop.scale)).reshape(S, S)
-
-
 def test_contour_nearest_edge_and_edge_budget_match_the_plain_minimum():
     """The renderer finds the nearest contour edge without derivatives and differentiates the
     distance to it alone, and may keep only ``max_edges`` edges: the silhouette and its forward-
@@ -189,8 +174,8 @@ def test_contour_nearest_edge_and_edge_budget_match_the_plain_minimum():
         return render(mesh, apply_increment(T, xi), CAM, crop, sigma, cfg).sil
 
     xi0 = jnp.zeros(6)
-    ref = np.asarray(_brute_contour_sil(mesh, T, crop, S, sigma))
-    J_ref = np.asarray(jax.jacfwd(lambda xi: _brute_contour_sil(mesh, apply_increment(T, xi), crop, S, sigma))(xi0))
+    ref = np.asarray(reference_contour_sil(mesh, T, CAM, crop, S, sigma))
+    J_ref = np.asarray(jax.jacfwd(lambda xi: reference_contour_sil(mesh, apply_increment(T, xi), CAM, crop, S, sigma))(xi0))
     assert np.abs(J_ref).max() > 1.0
     for k in (None, n_active):
         np.testing.assert_allclose(np.asarray(sil(xi0, k)), ref, atol=1e-5)
