@@ -27,6 +27,7 @@ returned, never silently passed off as good).
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import NamedTuple, Optional
@@ -449,13 +450,24 @@ def _max_contour_edges(mesh: Mesh, rotations):
                        jnp.max(jax.vmap(count, (0, None))(rotations, 12.0)))
 
 
+_BUDGETS: dict = {}  # content hash of (meshes, rotations) -> most active contour edges
+
+
 def contour_edge_budget(meshes, rotations, margin: float) -> int:
     """``RefineConfig.max_contour_edges`` for ``meshes`` (the scoring and refinement meshes):
     ``margin`` times the most active contour edges any of them shows over ``rotations``, rounded
-    up to a multiple of 8 (at most all the edges of the largest)."""
-    n = max(int(_max_contour_edges(m, rotations)) for m in meshes)
+    up to a multiple of 8 (at most all the edges of the largest). The count is remembered per
+    content of the meshes and rotations (~1 s on a CPU for the full-size settings' 1024)."""
+    h = hashlib.sha1()
+    for a in [x for m in meshes for x in (m.verts, m.faces)] + [rotations]:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(str((a.shape, a.dtype)).encode())
+        h.update(a.tobytes())
+    key = h.hexdigest()
+    if key not in _BUDGETS:
+        _BUDGETS[key] = max(int(_max_contour_edges(m, rotations)) for m in meshes)
     n_max = max(int(m.edge_faces.shape[0]) for m in meshes)
-    return int(min(n_max, 8 * -(-int(np.ceil(margin * max(n, 1))) // 8)))
+    return int(min(n_max, 8 * -(-int(np.ceil(margin * max(_BUDGETS[key], 1))) // 8)))
 
 
 def track_stereo_video(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, *, config: Optional[TrackConfig] = None,
