@@ -116,15 +116,23 @@ class CropObs(NamedTuple):
 def make_view_obs(mask, ignore, image, bbox, found, cam) -> ViewObs:
     """Build a :class:`ViewObs` from a detection (``mask, ignore (..., H, W)`` bool,
     ``image (..., H, W, 3)`` uint8 RGB, ``bbox (..., 4)``, ``found (...)``, ``cam (..., 4)``)."""
-    img = jnp.asarray(image, jnp.float32)
-    chroma = img / jnp.maximum(jnp.sum(img, -1, keepdims=True), 1.0)
+    # sent as they are (uint8 images, bool masks: a quarter of the bytes of float32) and converted
+    # on the device in one jitted program; converting on the host took ~0.8 s for a 24-frame
+    # stereo clip at 768x448 on a 2-core CPU
+    return _view_obs_on_device(*(jnp.asarray(x) for x in (mask, ignore, image, bbox, found, cam)))
+
+
+@jax.jit
+def _view_obs_on_device(mask, ignore, image, bbox, found, cam) -> ViewObs:
+    img = image.astype(jnp.float32)
+    total = img[..., 0] + img[..., 1] + img[..., 2]
     return ViewObs(
-        mask=jnp.asarray(mask, jnp.float32),
-        valid=1.0 - jnp.asarray(ignore, jnp.float32),
-        chroma=chroma,
-        bbox=jnp.asarray(bbox, jnp.float32),
-        found=jnp.asarray(found, bool),
-        cam=jnp.asarray(cam, jnp.float32),
+        mask=mask.astype(jnp.float32),
+        valid=1.0 - ignore.astype(jnp.float32),
+        chroma=img / jnp.maximum(total, 1.0)[..., None],
+        bbox=bbox.astype(jnp.float32),
+        found=found.astype(bool),
+        cam=cam.astype(jnp.float32),
     )
 
 
