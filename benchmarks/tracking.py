@@ -31,8 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from dreamitate_jax.camera import StereoRig  # noqa: E402
 from dreamitate_jax.tracking.detect import detect_video  # noqa: E402
-from dreamitate_jax.tracking.mesh import make_mesh  # noqa: E402
-from dreamitate_jax.tracking.metrics import rotation_error_deg, translation_error_mm  # noqa: E402
+from dreamitate_jax.tracking.mesh import make_mesh, sample_surface  # noqa: E402
 from dreamitate_jax.tracking.refine import RefineConfig  # noqa: E402
 from dreamitate_jax.tracking.track import TrackConfig, _track_core, prepare_meshes, track_inputs  # noqa: E402
 
@@ -132,15 +131,14 @@ def main(argv=None):
     t_detect = time.time() - t0
 
     T_gt = jnp.asarray(np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world, jnp.float32)
-    re = np.asarray(rotation_error_deg(res.T_cam1_tool, T_gt))
-    te = np.asarray(translation_error_mm(res.T_cam1_tool, T_gt))
-    re_m = np.asarray(rotation_error_deg(res.T_cam1_tool_midpoint, T_gt))
-    te_m = np.asarray(translation_error_mm(res.T_cam1_tool_midpoint, T_gt))
-    # modulo the tool's exact visual symmetries (the brush and the pusher: 180 deg about an axis)
-    sym = [jnp.asarray(np.block([[S, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]), jnp.float32)
-           for S in TA.symmetries(mesh)]
-    re_s = np.min([np.asarray(rotation_error_deg(res.T_cam1_tool, T_gt @ S)) for S in sym], 0)
-    re_ms = np.min([np.asarray(rotation_error_deg(res.T_cam1_tool_midpoint, T_gt @ S)) for S in sym], 0)
+    # tracking_accuracy's BOP errors, rotation also modulo the tool's exact visual symmetries
+    syms = TA.symmetries(mesh)
+    pts = sample_surface(mesh, 2000, seed=0)
+    ev = {k: TA.evaluate(T, T_gt, pts, syms) for k, T in (("fused", res.T_cam1_tool), ("midpoint", res.T_cam1_tool_midpoint))}
+
+    def mp(k, m):
+        return [ev[k][m]["median"], ev[k][m]["p90"]]
+
     out = {
         "device": str(jax.devices()[0]), "frames": n, "images": 2 * n, "size": [W, H], "renderer": args.renderer,
         "tool": args.tool if args.renderer == "mujoco" else "painter_tool", "fusion": args.fusion,
@@ -150,13 +148,9 @@ def main(argv=None):
         "first_call_s": t_first,
         "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
         "valid": int(np.asarray(res.valid).sum()),
-        "fused_re_deg_median_p90": [float(np.median(re)), float(np.percentile(re, 90))],
-        "fused_re_sym_deg_median_p90": [float(np.median(re_s)), float(np.percentile(re_s, 90))],
-        "n_symmetries": len(sym),
-        "fused_te_mm_median_p90": [float(np.median(te)), float(np.percentile(te, 90))],
-        "midpoint_re_deg_median_p90": [float(np.median(re_m)), float(np.percentile(re_m, 90))],
-        "midpoint_re_sym_deg_median_p90": [float(np.median(re_ms)), float(np.percentile(re_ms, 90))],
-        "midpoint_te_mm_median_p90": [float(np.median(te_m)), float(np.percentile(te_m, 90))],
+        "n_symmetries": len(syms),
+        **{f"{k}_{name}_median_p90": mp(k, m) for k in ev
+           for name, m in (("re_deg", "re_deg"), ("re_sym_deg", "re_sym_deg"), ("te_mm", "te_mm"), ("adds_mm", "adds_mm"))},
     }
     print(json.dumps(out, indent=1))
     if args.out:
