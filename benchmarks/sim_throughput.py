@@ -3,12 +3,16 @@
     python benchmarks/sim_throughput.py                 # GPU: N = 1024, 4096, 16384
     python benchmarks/sim_throughput.py --small         # CPU smoke run: N = 8, few steps
     python benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200
+    python benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --opt ls_iterations=20  # what-if
 
 For each task scene (arm(s) holding at home, servo targets held, objects resting/colliding):
 * ``mujoco_c``: ``mj_step`` steps/s on one thread;
 * ``mjx``: ``jit(vmap(scan(mjx.step)))`` over N scenes with per-scene perturbed initial states;
-  compile time (first call) and steady-state physics steps/s (N * steps / wall time).
-Prints one JSON line per measurement (device, task, N, compile_s, steps_per_s).
+  compile time (first call) and steady-state physics steps/s (N * steps / wall time), the best
+  and the median of ``--reps`` timed rollouts (each continuing from the last one's state).
+``--opt NAME=VALUE`` overrides ``MjModel.opt`` fields of every scene (e.g. ``ls_iterations=20``) to
+time a variant of the scenes' physics options beside the shipped one.
+Prints one JSON line per measurement (device, task, N, compile_s, steps_per_s, ...).
 """
 
 from __future__ import annotations
@@ -31,10 +35,12 @@ from dreamitate_jax.sim import execute as ex  # noqa: E402
 from dreamitate_jax.sim import tasks  # noqa: E402
 
 
-def _scene(task: str):
+def _scene(task: str, opt: dict):
     mod = tasks.TASKS[task]
     sc = mod.make_scene(jax.random.PRNGKey(0), "train")
     mj = sc.compile()
+    for k, v in opt.items():
+        setattr(mj.opt, k, type(getattr(mj.opt, k))(v))
     h = ex.arm_handles(mj, sc)
     d = ex.initial_data(mj, h)
     return mj, d
@@ -50,7 +56,7 @@ def bench_c(mj, d, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def bench_mjx(mj, d, n: int, steps: int):
+def bench_mjx(mj, d, n: int, steps: int, reps: int = 3):
     mx = mjx.put_model(mj, impl="jax")
     dx = mjx.put_data(mj, d, impl="jax")
     key = jax.random.PRNGKey(0)
@@ -72,12 +78,14 @@ def bench_mjx(mj, d, n: int, steps: int):
     out = rollout(batch)
     jax.block_until_ready(out.qpos)
     compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    out = rollout(out)
-    jax.block_until_ready(out.qpos)
-    run_s = time.perf_counter() - t
+    rates = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        out = rollout(out)
+        jax.block_until_ready(out.qpos)
+        rates.append(n * steps / (time.perf_counter() - t))
     ok = bool(jnp.all(jnp.isfinite(out.qpos)))
-    return compile_s, n * steps / run_s, ok
+    return compile_s, max(rates), float(np.median(rates)), ok
 
 
 def main(argv=None):
@@ -86,8 +94,17 @@ def main(argv=None):
     ap.add_argument("--batch", nargs="*", type=int, default=[1024, 4096, 16384])
     ap.add_argument("--steps", type=int, default=500, help="physics steps per MJX rollout")
     ap.add_argument("--c-steps", type=int, default=5000)
+    ap.add_argument("--reps", type=int, default=3, help="timed MJX rollouts per N (best and median reported)")
+    ap.add_argument("--opt", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="override MjModel.opt fields (e.g. ls_iterations=20 iterations=50)")
     ap.add_argument("--small", action="store_true", help="CPU smoke run (N = 8, 20 steps)")
     a = ap.parse_args(argv)
+    opt = {}
+    for kv in a.opt:
+        k, sep, v = kv.partition("=")
+        if not sep or not hasattr(mujoco.MjOption(), k) or k.startswith("_"):
+            raise SystemExit(f"--opt: expected NAME=VALUE with NAME a field of MjOption, got {kv!r}")
+        opt[k] = float(v) if "." in v or "e" in v.lower() else int(v)
     if a.small:
         a.batch, a.steps, a.c_steps = [8], 20, 500
     for t in a.tasks:
@@ -95,15 +112,18 @@ def main(argv=None):
             raise SystemExit(f"--tasks: unknown task {t!r}; expected {sorted(tasks.TASKS)}")
     dev = str(jax.devices()[0].device_kind)
     for task in a.tasks:
-        mj, d = _scene(task)
+        mj, d = _scene(task, opt)
         c = bench_c(mj, d, a.c_steps)
+        opts = dict(iterations=int(mj.opt.iterations), ls_iterations=int(mj.opt.ls_iterations),
+                    cone=int(mj.opt.cone), overrides=opt)
         print(json.dumps(dict(task=task, backend="mujoco_c", threads=1, steps_per_s=round(c, 1),
-                              nbody=mj.nbody, ngeom=mj.ngeom, nv=mj.nv)), flush=True)
+                              nbody=mj.nbody, ngeom=mj.ngeom, nv=mj.nv, **opts)), flush=True)
         for n in a.batch:
-            mj, d = _scene(task)
-            comp, sps, ok = bench_mjx(mj, d, n, a.steps)
-            print(json.dumps(dict(task=task, backend="mjx", device=dev, n=n, steps=a.steps,
-                                  compile_s=round(comp, 2), steps_per_s=round(sps, 1), finite=ok)), flush=True)
+            mj, d = _scene(task, opt)
+            comp, best, med, ok = bench_mjx(mj, d, n, a.steps, a.reps)
+            print(json.dumps(dict(task=task, backend="mjx", device=dev, n=n, steps=a.steps, reps=a.reps,
+                                  compile_s=round(comp, 2), steps_per_s=round(best, 1),
+                                  steps_per_s_median=round(med, 1), finite=ok, **opts)), flush=True)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ for stage in ${STAGES:-track sim train unet}; do
     trackc) cmd="python3 benchmarks/tracking.py --compile-only";;  # compile time alone (try NO_XLA_DEFAULTS=1)
     sim) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 1024 4096 16384 --steps 200";;
     sim4k) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200";;
+    # the shipped push-shape options beside the earlier 20 line-search iterations, same machine
+    simls) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200 --c-steps 500 --opt ls_iterations=20";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
     gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline

@@ -44,10 +44,16 @@ UR5E_BASE = scenes.yaw_pose(0.0, 0.45, 0.0, -math.pi / 2)
 # the robot replaying a demonstration, tracking it to 1 mm, ended elsewhere: mean IoU 0.62 with
 # pyramidal cones vs 0.83 with these, the demonstrations' own 0.89 (20 test scenes, 2026-12-15).
 # Elliptic cones need the iterations: with 4 (or 10) the replay fell to 0.04 (0.15); 20 gives the
-# same as 50.  The other tasks keep ``scenes.DEFAULT_OPTION``.
+# same as 50.  Line-search iterations are another matter: MJX runs all ``ls_iterations`` of every
+# Newton iteration under vmap (a scan of conds), so they cost MJX time whether needed or not
+# (its solve: 172 -> 116 ms for 256 scenes on a CPU, 20 -> 10), while C MuJoCo stops early.
+# 10 is enough: the robot's replay of 32 test demonstrations (C) ended bit-identical in 30 and
+# within 0.005 IoU in the other 2 (mean 0.8123 -> 0.8121; 8: 22 identical, 0.023; 6: one off by
+# 0.95), and 8 MJX executions of expert pushes ended within 0.42 mm (2026-12-17).  The other
+# tasks keep ``scenes.DEFAULT_OPTION``.
 OPTION_XML = (
     '<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10" solver="Newton" '
-    'iterations="20" ls_iterations="20"><flag eulerdamp="disable"/></option>'
+    'iterations="20" ls_iterations="10"><flag eulerdamp="disable"/></option>'
 )
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing at the table
 
