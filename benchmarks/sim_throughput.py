@@ -63,7 +63,7 @@ def bench_mjx(mj, d, n: int, steps: int, reps: int = 3):
     noise = 1e-3 * jax.random.normal(key, (n, mj.nv))
     batch = jax.vmap(lambda dq: dx.replace(qvel=dx.qvel + dq))(noise)
 
-    @jax.jit
+    @ex.jit_mjx
     def rollout(b):
         def one(d):
             def body(d, _):

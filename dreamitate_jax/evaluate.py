@@ -377,7 +377,7 @@ class _Executor:
         if key not in self._jit:
             mx = ex.put_scene(tr0.mj)
             run = ex.make_executor(tr0.handles, tr0.mj.opt.timestep, self.cfg)
-            self._jit[key] = (mx, jax.jit(jax.vmap(run, in_axes=(None, 0, 0))))
+            self._jit[key] = (mx, ex.jit_mjx(jax.vmap(run, in_axes=(None, 0, 0))))
         mx, fn = self._jit[key]
         d0 = [mjx.put_data(tr.mj, tr.datas[r], impl="jax") for tr, r, _ in jobs]
         d0 = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *d0)

@@ -24,6 +24,11 @@ rate = physics rate) from :func:`servo_targets`:
 task and object differ only in their state (object poses, targets live in ``data0`` / the
 metric's inputs), so N scenes x M trajectories of one object are one call; scenes with
 different objects (another letter) are different models: one call per object.
+
+Jit MJX programs with :func:`jit_mjx` (``jax.jit`` plus :func:`mjx_compiler_options`): on a CPU
+it compiles them without XLA's new CPU fusion emitters, which run MJX's kinematics -- chains of
+quaternion products down the body tree, fused into single loops -- 100x slower (jax 0.10.2:
+one ``mjx.step`` of 256 push-shape scenes 284 -> 17.5 ms).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from dreamitate_jax.sim import ik as ik_mod
 from dreamitate_jax.sim import scenes, tools
 
 __all__ = ["ExecConfig", "ExecResult", "ArmHandle", "arm_handles", "make_executor", "initial_data",
-           "put_scene", "execute_c", "contact_probe", "contact_c", "servo_gains", "servo_targets", "knot_velocities"]
+           "put_scene", "jit_mjx", "mjx_compiler_options", "execute_c", "contact_probe", "contact_c", "servo_gains", "servo_targets", "knot_velocities"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +114,26 @@ def initial_data(mj: mujoco.MjModel, handles: Sequence[ArmHandle], arm_q=None) -
 
 def put_scene(mj: mujoco.MjModel):
     return mjx.put_model(mj, impl="jax")
+
+
+def mjx_compiler_options(backend: str | None = None) -> dict | None:
+    """XLA compiler options for MJX programs on ``backend`` (default: JAX's default backend).
+
+    On the CPU: ``xla_cpu_use_fusion_emitters=False``. XLA's CPU fusion emitters (the default
+    since jax 0.5) fuse MJX's kinematics -- each body's quaternion the product of its parent's
+    and its joints', down the tree -- into loop fusions that recompute every upstream product
+    for every output element: ``smooth.kinematics`` of 256 push-shape scenes took 257 ms, 2.4 ms
+    without them; a whole ``mjx.step`` 284 -> 17.5 ms, compile 28 -> 15 s (this repository's
+    2-core CPU, 2026-12-17). Our own FK and IK, and the tracker, gain nothing or lose from it,
+    so it is set per program, not process-wide. Elsewhere ``None`` (XLA's defaults)."""
+    backend = jax.default_backend() if backend is None else backend
+    return {"xla_cpu_use_fusion_emitters": False} if backend == "cpu" else None
+
+
+def jit_mjx(fn, **kwargs):
+    """``jax.jit(fn, **kwargs)`` with :func:`mjx_compiler_options` for the default backend: the
+    way to jit anything that steps MJX (e.g. ``jit_mjx(jax.vmap(make_executor(...)))``)."""
+    return jax.jit(fn, compiler_options=mjx_compiler_options(), **kwargs)
 
 
 def servo_gains(mj: mujoco.MjModel, ctrladr: Sequence[int]):

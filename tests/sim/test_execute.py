@@ -45,8 +45,8 @@ def test_vmap_equals_loop():
         pose = ps.object_pose(r.data.qpos[adr:adr + 7])
         return r.data.qpos, r.ik_pos_err, ps.silhouette(scs[0].meta["boxes"], pose, scs[0].rig, 1, stride=8).sum()
 
-    qv, ev, sv = jax.jit(jax.vmap(trial))(d0, trajs)
-    single = jax.jit(trial)
+    qv, ev, sv = ex.jit_mjx(jax.vmap(trial))(d0, trajs)
+    single = ex.jit_mjx(trial)
     # the trials are sliced on the host (d0 is numpy): indexing device arrays eagerly compiles a
     # gather per leaf shape (~140 tiny programs); ``single`` sees the same shapes and dtypes
     trajs_np = np.asarray(trajs)
@@ -145,3 +145,32 @@ def test_servo_gains_reject_other_actuators():
 
     with pytest.raises(ValueError, match="position"):
         ex.servo_gains(m, [0])
+
+
+def test_jit_mjx_kinematics_match_mujoco_c():
+    """MJX programs jitted with :func:`execute.jit_mjx` (on a CPU: without XLA's CPU fusion
+    emitters) compute MuJoCo's kinematics: body positions and orientations of 8 random arm
+    postures and shape poses equal C MuJoCo's ``mj_kinematics``."""
+    from mujoco.mjx._src import smooth
+
+    assert ex.mjx_compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
+    assert ex.mjx_compiler_options("gpu") is None
+    sc = ps.make_scene(jax.random.PRNGKey(0), "train", shape="L")
+    mj = sc.compile()
+    h = ex.arm_handles(mj, sc)
+    adr = mj.jnt_qposadr[mj.joint("shape_free").id]
+    rng = np.random.default_rng(1)
+    d = ex.initial_data(mj, h)
+    qs = np.tile(d.qpos, (8, 1))
+    qs[:, list(h[0].qadr)] += rng.uniform(-0.5, 0.5, (8, len(h[0].qadr)))
+    qs[:, adr:adr + 3] += rng.uniform(-0.1, 0.1, (8, 3))
+    quat = rng.normal(size=(8, 4))
+    qs[:, adr + 3:adr + 7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    mx = ex.put_scene(mj)
+    dx = mjx.put_data(mj, d, impl="jax")
+    kin = ex.jit_mjx(jax.vmap(lambda q: smooth.kinematics(mx, dx.replace(qpos=q))))(jnp.asarray(qs, jnp.float32))
+    for i in range(8):
+        d.qpos[:] = qs[i]
+        mujoco.mj_kinematics(mj, d)
+        np.testing.assert_allclose(np.asarray(kin.xpos[i]), d.xpos, atol=2e-5)
+        np.testing.assert_allclose(np.abs(np.sum(np.asarray(kin.xquat[i]) * d.xquat, -1)), 1.0, atol=2e-5)
