@@ -6,7 +6,7 @@ backend: ``MUJOCO_GL=egl`` on a GPU host, ``osmesa`` on CPU) or by the independe
 painter of the tests (``--renderer painter``); the empty scene is passed as the background so
 all 24 frames hold the tool. ``track_stereo_video`` runs once to compile, then ``--repeats``
 times; we report the best wall time of the whole call (host detection + device tracking + the
-transfer back), the detection time alone, and the accuracy of the same run (BOP errors of the
+transfer back), that call's host and device parts, the detection time alone, and the accuracy of the same run (BOP errors of the
 fused poses against the ground truth).
 
     python benchmarks/tracking.py                 # full size (GPU)
@@ -114,9 +114,15 @@ def main(argv=None):
         print(json.dumps(out, indent=1))
         return 0
 
+    split = []  # per call: (host side: detection + observations, device side: tracking + transfer back)
+
     def run():
+        t0 = time.time()
         a = track_inputs(f1, f2, rig, mesh, None, cfg, bg1, bg2, meshes)
-        return jax.block_until_ready(compiled(*a[:-1]))
+        t1 = time.time()
+        r = jax.tree.map(np.asarray, compiled(*a[:-1]))
+        split.append((t1 - t0, time.time() - t1))
+        return r
 
     t0 = time.time()
     res = run()
@@ -126,6 +132,7 @@ def main(argv=None):
         t0 = time.time()
         res = run()
         times.append(time.time() - t0)
+    best = 1 + int(np.argmin(times))
     t0 = time.time()
     detect_video(f1, bg1, None, cfg.detect), detect_video(f2, bg2, None, cfg.detect)
     t_detect = time.time() - t0
@@ -147,6 +154,7 @@ def main(argv=None):
         "temp_gb": temp_gb, "contour_edges": edges,
         "first_call_s": t_first,
         "track_s_best": min(times), "track_s_all": times, "detect_s": t_detect,
+        "host_s_of_best": split[best][0], "device_s_of_best": split[best][1],
         "valid": int(np.asarray(res.valid).sum()),
         "n_symmetries": len(syms),
         **{f"{k}_{name}_median_p90": mp(k, m) for k in ev

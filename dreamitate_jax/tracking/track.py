@@ -179,6 +179,7 @@ def track_views(mesh_c: Mesh, mesh_f: Mesh, obs: ViewObs, rotations, cfg: TrackC
     return jnp.swapaxes(T_all, 0, 1), jnp.swapaxes(s_all, 0, 1)
 
 
+@partial(jax.jit, static_argnames=("cfg", "size", "crop_bbox"))
 def _joint_refine(T_init, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, T_c2_c1, cfg: TrackConfig, size=None,
                   sigmas=None, crop_bbox: bool = False):
     """Refine one camera-1 pose ``(4, 4)`` against both views; returns ``(T, iou (2,))``.
