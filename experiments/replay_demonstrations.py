@@ -11,7 +11,7 @@ shape's end pose is scored with the task metric.  The demonstration's own score 
 beside it: the gap is what executing a 6-fps tool trajectory with a robot, in the evaluation's
 physics, loses.
 
-    python experiments/replay_demonstrations.py [--n 32] [--split test] [--seed 0] [--hz 6] [--interp cubic|linear] [--no-velocity-ff] [--out out/replay.json]
+    python experiments/replay_demonstrations.py [--n 32] [--split test] [--seed 0] [--hz 6] [--interp cubic|linear] [--no-velocity-ff] [--ls-iterations N] [--out out/replay.json]
 """
 from __future__ import annotations
 
@@ -26,7 +26,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def replay(scene_seed: int, split: str, hz: float = 6.0, interp: str = "cubic", velocity_ff: bool = True) -> dict:
+def replay(scene_seed: int, split: str, hz: float = 6.0, interp: str = "cubic", velocity_ff: bool = True,
+           ls_iterations: int | None = None) -> dict:
     import jax.numpy as jnp
 
     from dreamitate_jax.camera import StereoRig
@@ -39,6 +40,8 @@ def replay(scene_seed: int, split: str, hz: float = 6.0, interp: str = "cubic", 
     T = np.concatenate([r.T_world_tool[1:], r.T_world_tool[-1:]], 0)[:n]
     sc = r.scene
     m = sc.compile()
+    if ls_iterations is not None:  # the robot's world only; the demonstration has its own solver
+        m.opt.ls_iterations = int(ls_iterations)
     h = ex.arm_handles(m, sc)
     adr = m.jnt_qposadr[m.joint("shape_free").id]
     q, sols = ex.execute_c(m, ex.initial_data(m, h), h, T[None],
@@ -65,20 +68,22 @@ def main(argv=None):
                    help="tool poses per second handed to the robot (6: the clip's; more: what finer sampling would recover)")
     p.add_argument("--interp", default="cubic", choices=("cubic", "linear"), help="servo targets between waypoints")
     p.add_argument("--no-velocity-ff", action="store_true", help="no velocity feed-forward (the arm lags kv/kp behind)")
+    p.add_argument("--ls-iterations", type=int, default=None,
+                   help="override the scene's line-search iterations for the robot (default: the scene's)")
     p.add_argument("--out", default="out/replay_demonstrations.json")
     a = p.parse_args(argv)
     t0 = time.time()
     rows, no_plan = [], 0
     for i in range(a.n):
         try:
-            row = replay(ev.trial_seed(a.seed, i), a.split, a.hz, a.interp, not a.no_velocity_ff)
+            row = replay(ev.trial_seed(a.seed, i), a.split, a.hz, a.interp, not a.no_velocity_ff, a.ls_iterations)
         except RuntimeError:  # the demonstrator finds no one-clip plan on this scene
             no_plan += 1
             continue
         rows.append(row)
         print(i, json.dumps(row), flush=True)
     R = {k: np.array([r[k] for r in rows], float) for k in ("start_iou", "demo_iou", "robot_iou", "robot_rot_err_deg")}
-    summary = dict(n=a.n, hz=a.hz, interp=a.interp, velocity_ff=not a.no_velocity_ff, replayed=len(rows), no_plan=no_plan, seconds=round(time.time() - t0, 1),
+    summary = dict(n=a.n, hz=a.hz, interp=a.interp, velocity_ff=not a.no_velocity_ff, ls_iterations=a.ls_iterations, replayed=len(rows), no_plan=no_plan, seconds=round(time.time() - t0, 1),
                    mean_start_iou=float(R["start_iou"].mean()), mean_demo_iou=float(R["demo_iou"].mean()),
                    mean_robot_iou=float(R["robot_iou"].mean()),
                    median_robot_rot_err_deg=float(np.median(R["robot_rot_err_deg"])),
