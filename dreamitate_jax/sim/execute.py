@@ -119,8 +119,8 @@ def put_scene(mj: mujoco.MjModel):
 def mjx_compiler_options(backend: str | None = None) -> dict | None:
     """XLA compiler options for MJX programs on ``backend`` (default: JAX's default backend).
 
-    On the CPU: ``xla_cpu_use_fusion_emitters=False``. XLA's CPU fusion emitters (the default
-    since jax 0.5) fuse MJX's kinematics -- each body's quaternion the product of its parent's
+    On the CPU: ``xla_cpu_use_fusion_emitters=False``. XLA's CPU fusion emitters (on by default
+    in jax 0.10.2, which we use) fuse MJX's kinematics -- each body's quaternion the product of its parent's
     and its joints', down the tree -- into loop fusions that recompute every upstream product
     for every output element: ``smooth.kinematics`` of 256 push-shape scenes took 257 ms, 2.4 ms
     without them; a whole ``mjx.step`` 284 -> 17.5 ms, compile 28 -> 15 s (this repository's
