@@ -26,7 +26,7 @@ demo: setup
 	$(BIN)/dreamitate demo
 
 test: setup
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -1,7 +1,5 @@
 import os
 
-import pytest
-
 # MuJoCo's CPU renderer; keep JAX on the CPU and quiet.
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -21,21 +19,3 @@ try:  # the PyTorch references run far faster single-threaded on this 2-core mac
     torch.set_num_threads(1)
 except ImportError:
     pass
-
-
-# `make test` distributes whole groups to its two xdist workers (`--dist loadgroup`); a group is a
-# test file, except that files compiling the same large program share one, so they run on one
-# worker one after the other and the later ones reuse the program (in memory, or from the
-# compilation cache) instead of compiling it at the same time on the other worker
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED_GROUPS = {
-    # the policy's 192x112 pusher tracker (~40 s to compile on 2 cores)
-    "tests/policy/test_dreamitate.py": "pusher_tracker_192x112",
-    "tests/policy/test_tracking_heading.py": "pusher_tracker_192x112",
-}
-
-
-def pytest_collection_modifyitems(config, items):
-    for item in items:
-        rel = os.path.relpath(str(item.path), _ROOT).replace(os.sep, "/")
-        item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(rel, rel)))
