@@ -124,14 +124,10 @@ def main(argv=None):
         split.append((t1 - t0, time.time() - t1))
         return r
 
-    t0 = time.time()
-    res = run()
-    t_first = time.time() - t0
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.time()
+    for _ in range(1 + args.repeats):
         res = run()
-        times.append(time.time() - t0)
+    t_first = sum(split[0])
+    times = [h + d for h, d in split[1:]]  # the whole call: host + device
     best = 1 + int(np.argmin(times))
     t0 = time.time()
     detect_video(f1, bg1, None, cfg.detect), detect_video(f2, bg2, None, cfg.detect)
