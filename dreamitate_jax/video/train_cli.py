@@ -131,6 +131,13 @@ def model_config(name: str, width: int, height: int):
         )
         vcfg = V.VAEConfig(block_out_channels=(8,), layers_per_block=1, latent_channels=4, norm_num_groups=8)
         ecfg = E.SmallImageEncoderConfig(channels=(8,), context_dim=8, image_size=8, groups=8)
+        # one VAE block: no downsampling, so the VAE's mid-block attention spans every pixel of a
+        # frame (at 192x112 XLA asked for 278 GB and failed deep in the first VAE step)
+        n = (width // vcfg.downsample_factor) * (height // vcfg.downsample_factor)
+        if n > 64 * 64:
+            raise ValueError(f"--config tiny is a test config for frames of at most 64x64 pixels: its VAE does not "
+                             f"downsample, so at {width}x{height} its attention spans {n} latent pixels "
+                             f"({n * n * 4 / 1e9:.1f} GB per frame in fp32); use --config micro or small")
         return P.PipelineConfig(ucfg, vcfg, ecfg)
     raise ValueError(f"--config: unknown {name!r}, expected one of {CONFIGS}")
 

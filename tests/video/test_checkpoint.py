@@ -196,6 +196,10 @@ def test_train_video_cli_rejects_bad_arguments(tmp_path):
         train_video.main(["--task", "juggling", "--config", "tiny", "--data", str(tmp_path), "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="only --config svd"):
         train_video.main(base + ["--config", "tiny", "--init", str(tmp_path), "--data", str(tmp_path)])
+    # the test config at the small model's size: refused before any allocation (it was a 278 GB
+    # out-of-memory error inside the first VAE step)
+    with pytest.raises(ValueError, match="tiny is a test config .* 192x112 .* 21504 latent pixels"):
+        train_video.main(base + ["--config", "tiny", "--width", "192", "--height", "112", "--data", str(tmp_path)])
 
 
 def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
