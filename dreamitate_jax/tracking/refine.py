@@ -141,8 +141,7 @@ def super_fibonacci_rotations(n: int) -> np.ndarray:
     """``n`` near-uniform rotations ``(n, 3, 3)`` from super-Fibonacci spirals (Alexa 2022):
     ``s = i + 1/2``, ``r = sqrt(s/n)``, ``R = sqrt(1 - s/n)``, ``a = 2 pi s / sqrt(2)``,
     ``b = 2 pi s / psi`` (``psi^4 = psi + 4``), ``q = (r sin a, r cos a, R sin b, R cos b)``.
-    Computed once per ``n`` (eagerly, 0.14 s of every tracking call's host side for 1024 on a
-    2-core CPU before it was remembered); the array returned is read-only."""
+    Computed once per ``n`` and remembered; the array returned is read-only."""
     return _super_fibonacci_rotations(int(n))
 
 
