@@ -21,7 +21,6 @@ other non-tool foreground: unknown pixels do not vote), the image's chromaticity
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
@@ -140,21 +139,13 @@ def _view_obs_on_device(mask, ignore, image, bbox, found, cam) -> ViewObs:
 def super_fibonacci_rotations(n: int) -> np.ndarray:
     """``n`` near-uniform rotations ``(n, 3, 3)`` from super-Fibonacci spirals (Alexa 2022):
     ``s = i + 1/2``, ``r = sqrt(s/n)``, ``R = sqrt(1 - s/n)``, ``a = 2 pi s / sqrt(2)``,
-    ``b = 2 pi s / psi`` (``psi^4 = psi + 4``), ``q = (r sin a, r cos a, R sin b, R cos b)``.
-    Computed once per ``n`` and remembered; the array returned is read-only."""
-    return _super_fibonacci_rotations(int(n))
-
-
-@functools.lru_cache(maxsize=8)
-def _super_fibonacci_rotations(n: int) -> np.ndarray:
+    ``b = 2 pi s / psi`` (``psi^4 = psi + 4``), ``q = (r sin a, r cos a, R sin b, R cos b)``."""
     psi = 1.533751168755204288118041
     s = np.arange(n, dtype=np.float64) + 0.5
     r, R = np.sqrt(s / n), np.sqrt(1.0 - s / n)
     a, b = 2 * np.pi * s / np.sqrt(2.0), 2 * np.pi * s / psi
     q = np.stack([r * np.sin(a), r * np.cos(a), R * np.sin(b), R * np.cos(b)], -1)  # (x, y, z, w) any order is uniform
-    R = np.array(geo.quat_to_matrix(jnp.asarray(q[:, [3, 0, 1, 2]], jnp.float32)))
-    R.setflags(write=False)
-    return R
+    return np.asarray(geo.quat_to_matrix(jnp.asarray(q[:, [3, 0, 1, 2]], jnp.float32)))
 
 
 def apply_increment(T, xi):

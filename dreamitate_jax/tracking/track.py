@@ -515,8 +515,8 @@ def track_inputs(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, cfg: TrackCon
         found=np.stack([d[3] for d in dets]),
         cam=np.stack([np.broadcast_to(c, (T_len, 4)) for c in cams]),
     )
-    rotations = super_fibonacci_rotations(cfg.refine.n_hypotheses)  # numpy: hashed without a device sync
+    rotations = jnp.asarray(super_fibonacci_rotations(cfg.refine.n_hypotheses))
     if cfg.refine.max_contour_edges is None and cfg.contour_edge_margin > 0:
         k = contour_edge_budget((mesh_c, mesh_f), rotations, cfg.contour_edge_margin)
         cfg = replace(cfg, refine=replace(cfg.refine, max_contour_edges=k))
-    return mesh_c, mesh_f, obs, jnp.asarray(rotations), rig, cfg
+    return mesh_c, mesh_f, obs, rotations, rig, cfg

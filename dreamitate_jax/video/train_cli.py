@@ -135,7 +135,7 @@ def model_config(name: str, width: int, height: int):
         # frame (at 192x112 XLA asked for 278 GB and failed deep in the first VAE step)
         n = (width // vcfg.downsample_factor) * (height // vcfg.downsample_factor)
         if n > 64 * 64:
-            raise ValueError(f"--config tiny is a test config for frames of at most 64x64 pixels: its VAE does not "
+            raise ValueError(f"--config tiny is a test config for frames of at most 4096 pixels (64x64): its VAE does not "
                              f"downsample, so at {width}x{height} its attention spans {n} latent pixels "
                              f"({n * n * 4 / 1e9:.1f} GB per frame in fp32); use --config micro or small")
         return P.PipelineConfig(ucfg, vcfg, ecfg)
