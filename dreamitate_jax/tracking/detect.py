@@ -11,11 +11,14 @@ frame (the empty scene; in a generated video, the input image):
    (the classic Chai & Ngan skin box, OpenCV's YCrCb scaling 0..255), restricted to the
    foreground (wooden tables are skin-coloured), opened with a 3x3 kernel (drops the thin
    skin-coloured rims where an orange tool blends into the table) and dilated by
-   ``skin_dilate`` pixels so the hand's own anti-aliased rim goes with it.
+   ``skin_dilate`` pixels so the hand's own anti-aliased rim goes with it. With a chromatic
+   tool colour given, a pixel of the tool's hue and saturation is not skin: the shaded faces of
+   a warm-coloured tool (the yellow pusher's, at 45% of its brightness) fall inside the box.
 3. **Colour segmentation** when the tool's RGB is known: pixels within ``hue_tol`` degrees of the
-   tool's hue with saturation and value within ``sat_tol``/``val_tol`` of it (for an achromatic
-   tool, saturation < 0.25 -- hue is meaningless -- only value and low saturation are tested).
-   The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
+   tool's hue with saturation within ``sat_tol`` of it and value from ``min(v - val_tol,
+   shade_frac * v)`` (faces in shade) to ``v + val_tol`` of the tool's value ``v`` (for an
+   achromatic tool, saturation < 0.25 -- hue is meaningless -- only value and low saturation are
+   tested). The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
    skin-coloured).
 4. **Morphological clean-up** (opening then closing with elliptical kernels of diameter
    ``open_px`` / ``close_px``),
@@ -24,7 +27,10 @@ frame (the empty scene; in a generated video, the input image):
 
 Outputs a :class:`Detection` with the tool mask, an *ignore* mask (foreground that is not tool:
 the hand and other moving things -- unknown for render-and-compare, neither tool nor
-background), the tool's box and a found flag.
+background), the tool's box and a found flag. The tool's own rim -- changed pixels within
+``rim_px`` of the mask that fail the pixel test (covered by less than about half) -- is
+background, not unknown: unknown pixels around the mask let the fitted silhouette grow for free
+(at 192x112 the tracked pusher sat ~2 mm closer to the cameras than the truth).
 """
 from __future__ import annotations
 
@@ -52,6 +58,8 @@ class DetectConfig:
     hue_tol: float = 20.0
     sat_tol: float = 0.35
     val_tol: float = 0.45
+    shade_frac: Optional[float] = 0.35
+    rim_px: int = 1
     open_px: int = 3
     close_px: int = 5
     keep_frac: float = 0.2
@@ -91,20 +99,34 @@ def _rgb_to_hsv01(rgb) -> np.ndarray:
     return hsv.reshape(np.shape(rgb)[:-1] + (3,))
 
 
-def color_mask(img, tool_rgb: Sequence[float], cfg: DetectConfig = DetectConfig()) -> np.ndarray:
-    """``(H, W) bool`` pixels whose HSV colour is near ``tool_rgb`` (0..255 or floats in [0, 1])."""
-    img = _check_image(img, "color_mask image")
+def _tool_hsv(tool_rgb) -> np.ndarray:
     c = np.asarray(tool_rgb, np.float64).reshape(3)
     if c.max() <= 1.0:
         c = c * 255.0
-    th, ts, tv = _rgb_to_hsv01(c.astype(np.float32))
-    hsv = _rgb_to_hsv01(img)
-    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    return _rgb_to_hsv01(c.astype(np.float32))
+
+
+def _hue_sat_match(hsv, tool_hsv, cfg: DetectConfig) -> np.ndarray:
+    """The hue and saturation half of :func:`color_mask` (a chromatic tool only): what shading,
+    which scales a surface's RGB, leaves alone."""
+    th, ts, _ = tool_hsv
+    dh = np.abs(hsv[..., 0] - th)
+    dh = np.minimum(dh, 360.0 - dh)
+    s = hsv[..., 1]
+    return (dh <= cfg.hue_tol) & (np.abs(s - ts) <= cfg.sat_tol) & (s >= 0.15)
+
+
+def color_mask(img, tool_rgb: Sequence[float], cfg: DetectConfig = DetectConfig(), hsv=None) -> np.ndarray:
+    """``(H, W) bool`` pixels whose HSV colour is near ``tool_rgb`` (0..255 or floats in [0, 1]);
+    ``hsv``: the image's :func:`_rgb_to_hsv01`, when the caller has it already."""
+    img = _check_image(img, "color_mask image")
+    th, ts, tv = _tool_hsv(tool_rgb)
+    hsv = _rgb_to_hsv01(img) if hsv is None else hsv
+    s, v = hsv[..., 1], hsv[..., 2]
     if ts < 0.25:  # achromatic tool: hue undefined
         return (np.abs(v - tv) <= cfg.val_tol) & (s <= max(0.25, ts + 0.15))
-    dh = np.abs(h - th)
-    dh = np.minimum(dh, 360.0 - dh)
-    return (dh <= cfg.hue_tol) & (np.abs(s - ts) <= cfg.sat_tol) & (np.abs(v - tv) <= cfg.val_tol) & (s >= 0.15)
+    lo = tv - cfg.val_tol if cfg.shade_frac is None else min(tv - cfg.val_tol, cfg.shade_frac * tv)
+    return _hue_sat_match(hsv, (th, ts, tv), cfg) & (v >= lo) & (v <= tv + cfg.val_tol)
 
 
 def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
@@ -148,6 +170,16 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     skin = skin_mask(img, cfg)
     if background is not None:
         skin &= fg  # only moving skin is a hand (wooden tables are skin-coloured too)
+    hsv = None
+    if tool_rgb is not None:
+        thsv = _tool_hsv(tool_rgb)
+        hsv = _rgb_to_hsv01(img)
+        if thsv[1] >= 0.25:
+            # the shaded faces of a warm-coloured tool (a yellow one's darker faces) fall inside the
+            # YCrCb skin box; a pixel with the tool's hue and saturation is tool, not hand (a 192x112
+            # render of the yellow pusher lost its paddle and shaft to the skin mask otherwise)
+            idx = np.flatnonzero(skin)  # (few pixels: only these are tested)
+            skin.reshape(-1)[idx[_hue_sat_match(hsv.reshape(-1, 3)[idx], thsv, cfg)]] = False
     # opening drops thin skin-coloured rims (anti-aliased edges of orange/red tools)
     skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, _kernel(1)) > 0
     if cfg.skin_dilate > 0:
@@ -157,10 +189,11 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
         c = np.asarray(tool_rgb, np.float64).reshape(1, 1, 3)
         c8 = np.clip(c * 255.0 if c.max() <= 1.0 else c, 0, 255).astype(np.uint8)
         remove_skin = not bool(skin_mask(np.broadcast_to(c8, (1, 1, 3)).copy(), cfg)[0, 0])
-        cand &= color_mask(img, tool_rgb, cfg)
+        cand &= color_mask(img, tool_rgb, cfg, hsv)
     if remove_skin:
         cand &= ~skin
     m = cand.astype(np.uint8)
+    pixel_test = cand  # before the clean-up
     if cfg.open_px > 0:
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _kernel(max(cfg.open_px // 2, 1)))
     if cfg.close_px > 0:
@@ -187,6 +220,12 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     found = cv2.countNonZero(m8) >= cfg.min_area
     if background is not None:
         ignore = fg & ~mask
+        if cfg.rim_px > 0 and found:
+            # the tool's own anti-aliased rim -- pixels next to the mask that changed but fail the
+            # pixel test (partly covered: mixed with the table) -- is background, not unknown: left
+            # unknown, it let the fitted silhouette grow outwards for free
+            rim = (cv2.dilate(m8, np.ones((2 * cfg.rim_px + 1,) * 2, np.uint8)) > 0) & ~mask & ~pixel_test
+            ignore &= ~(rim & ~skin) if remove_skin else ~rim
     else:
         ignore = skin & ~mask if remove_skin else np.zeros((H, W), bool)
     if remove_skin:

@@ -116,3 +116,40 @@ def test_foreground_matches_the_per_pixel_formula_and_threads_change_nothing():
     one, four = detect_video(frames, workers=1), detect_video(frames, workers=4)
     assert all(np.array_equal(x, y) for x, y in zip(one, four))
     assert one[3][1:].all()
+
+
+def test_shaded_faces_of_a_warm_tool_and_its_rim():
+    """A yellow tool (the pusher's colour) with a lit and a shaded face on a dark table, drawn at
+    4x and area-downscaled (so its rim pixels are partly covered), held by a skin-coloured hand.
+    The shaded face's colour lies inside the YCrCb skin box; it is tool all the same (same hue
+    and saturation), so it is in the mask and not given up as unknown. The rim pixels covered
+    less than half -- which changed, but fail the colour test -- are background, not unknown.
+    Reference: the tool's coverage per pixel from the 4x OpenCV drawing."""
+    s = 4
+    lit, shade = np.array([242, 217, 26]), np.array([242, 217, 26]) * 0.45
+    table = (20, 20, 22)
+    big_bg = np.empty((H * s, W * s, 3), np.float64)
+    big_bg[:] = table
+    big = big_bg.copy()
+    face_a = np.array([[40, 40], [120, 34], [121, 50], [41, 56]]) * s  # slanted edges: rim pixels of every coverage
+    face_b = np.array([[41, 56], [121, 50], [118, 60], [44, 66]]) * s
+    cv2.fillPoly(big, [face_a], lit.tolist())
+    cv2.fillPoly(big, [face_b], shade.tolist())
+    cv2.ellipse(big, (150 * s, 48 * s), (22 * s, 14 * s), 0, 0, 360, SKIN, -1)  # the hand, off the tool's end
+    cov = np.zeros((H * s, W * s), np.float64)
+    cv2.fillPoly(cov, [face_a, face_b], 1.0)
+    hand_big = np.zeros((H * s, W * s), np.float64)
+    cv2.ellipse(hand_big, (150 * s, 48 * s), (22 * s, 14 * s), 0, 0, 360, 1.0, -1)
+    down = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
+    img, bg = np.round(down(big)).astype(np.uint8), np.round(down(big_bg)).astype(np.uint8)
+    cov, hand = down(cov), down(hand_big) > 0
+    assert skin_mask(np.round(shade)[None, None].astype(np.uint8))[0, 0]  # the premise
+    d = detect_tool(img, bg, tool_rgb=tuple(lit))
+    ref = cov > 0.5  # (the shaded face's half-covered rim is as dark as a shadow: left out)
+    assert _iou(d.mask, ref) > 0.97, _iou(d.mask, ref)
+    shaded = np.zeros((H * s, W * s), np.float64)
+    cv2.fillPoly(shaded, [face_b], 1.0)
+    assert d.mask[down(shaded) > 0.99].mean() > 0.97  # the shaded face (morphology rounds its corners)
+    rim = (cov > 0) & (cov < 0.5)
+    assert rim.sum() > 40 and not d.ignore[rim].any()  # the rim is background
+    assert (d.mask & hand).sum() == 0 and d.ignore[hand & ~d.mask].mean() > 0.95  # the hand: unknown
