@@ -99,11 +99,14 @@ def _rgb_to_hsv01(rgb) -> np.ndarray:
     return hsv.reshape(np.shape(rgb)[:-1] + (3,))
 
 
-def _tool_hsv(tool_rgb) -> np.ndarray:
+def _tool_rgb255(tool_rgb) -> np.ndarray:
+    """``(3,) float64`` in 0..255 of a colour given in 0..255 or as floats in [0, 1]."""
     c = np.asarray(tool_rgb, np.float64).reshape(3)
-    if c.max() <= 1.0:
-        c = c * 255.0
-    return _rgb_to_hsv01(c.astype(np.float32))
+    return c * 255.0 if c.max() <= 1.0 else c
+
+
+def _tool_hsv(tool_rgb) -> np.ndarray:
+    return _rgb_to_hsv01(_tool_rgb255(tool_rgb).astype(np.float32))
 
 
 def _hue_sat_match(hsv, tool_hsv, cfg: DetectConfig) -> np.ndarray:
@@ -179,16 +182,15 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
             # YCrCb skin box; a pixel with the tool's hue and saturation is tool, not hand (a 192x112
             # render of the yellow pusher lost its paddle and shaft to the skin mask otherwise)
             idx = np.flatnonzero(skin)  # (few pixels: only these are tested)
-            skin.reshape(-1)[idx[_hue_sat_match(hsv.reshape(-1, 3)[idx], thsv, cfg)]] = False
+            skin.flat[idx[_hue_sat_match(hsv.reshape(-1, 3)[idx], thsv, cfg)]] = False
     # opening drops thin skin-coloured rims (anti-aliased edges of orange/red tools)
     skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, _kernel(1)) > 0
     if cfg.skin_dilate > 0:
         skin = cv2.dilate(skin.astype(np.uint8), _kernel(cfg.skin_dilate)) > 0
     remove_skin = True
     if tool_rgb is not None:
-        c = np.asarray(tool_rgb, np.float64).reshape(1, 1, 3)
-        c8 = np.clip(c * 255.0 if c.max() <= 1.0 else c, 0, 255).astype(np.uint8)
-        remove_skin = not bool(skin_mask(np.broadcast_to(c8, (1, 1, 3)).copy(), cfg)[0, 0])
+        c8 = np.clip(_tool_rgb255(tool_rgb), 0, 255).astype(np.uint8).reshape(1, 1, 3)
+        remove_skin = not bool(skin_mask(c8, cfg)[0, 0])
         cand &= color_mask(img, tool_rgb, cfg, hsv)
     if remove_skin:
         cand &= ~skin
