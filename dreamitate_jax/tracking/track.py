@@ -188,41 +188,26 @@ def _joint_refine(T_init, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, T_c2_c1, cfg: 
     rc = cfg.refine
     S = rc.fine_size if size is None else size
     with_color = rc.color_weight > 0
-    o = _stack_views(o1, o2)
     if crop_bbox:
-        crops = jax.vmap(crop_from_bbox, in_axes=(0, None, None))(o.bbox, S, rc.crop_margin)
+        c1, c2 = crop_from_bbox(o1.bbox, S, rc.crop_margin), crop_from_bbox(o2.bbox, S, rc.crop_margin)
     else:
-        crops = jax.vmap(view_crop, in_axes=(0, 0, None, None, None))(
-            o, _in_both(T_init, T_c2_c1), mesh_f, S, rc.crop_margin)
-    co = jax.vmap(crop_obs, in_axes=(0, 0, None, None))(o, crops, S, with_color)
-    w = o.found.astype(jnp.float32)  # (2,)
+        c1 = view_crop(o1, T_init, mesh_f, S, rc.crop_margin)
+        c2 = view_crop(o2, T_c2_c1 @ T_init, mesh_f, S, rc.crop_margin)
+    co1, co2 = crop_obs(o1, c1, S, with_color), crop_obs(o2, c2, S, with_color)
+    w1 = o1.found.astype(jnp.float32)
+    w2 = o2.found.astype(jnp.float32)
 
-    def res(T, s):  # both views' residuals, view 1's first
-        r = jax.vmap(residuals, in_axes=(0, None, 0, 0, None, None, None))(_in_both(T, T_c2_c1), mesh_f, o.cam, co,
-                                                                           s, rc, S)
-        return (w[:, None] * r).reshape(-1)
+    def res(T, s):
+        r1 = residuals(T, mesh_f, o1.cam, co1, s, rc, S)
+        r2 = residuals(T_c2_c1 @ T, mesh_f, o2.cam, co2, s, rc, S)
+        return jnp.concatenate([w1 * r1, w2 * r2])
 
     if sigmas is None:
         sigmas = jnp.asarray(np.geomspace(cfg.joint_sigma[0], cfg.joint_sigma[1], cfg.joint_iters), jnp.float32)
     T = lm_refine_multi(T_init, res, sigmas, rc.lm_lambda0, rc.max_step_rel * mesh_f.diameter, rc.max_step_rot)
     T = jnp.where(jnp.all(jnp.isfinite(T)), T, T_init)
-    return T, _ious_both(T, mesh_f, o, co, T_c2_c1, rc, S)
-
-
-def _stack_views(o1, o2):
-    """The two views' observations (or crops) as one pytree with a leading axis of 2."""
-    return jax.tree.map(lambda a, b: jnp.stack([a, b]), o1, o2)
-
-
-def _in_both(T_c1, T_c2_c1):
-    """``(2, 4, 4)``: a camera-1 pose as seen by camera 1 and by camera 2."""
-    return jnp.stack([T_c1, T_c2_c1 @ T_c1])
-
-
-def _ious_both(T_c1, mesh, o: ViewObs, co, T_c2_c1, rc, S):
-    """``(2,)``: the IoU of camera-1 pose ``T_c1`` in each view (``o``, ``co`` stacked by
-    :func:`_stack_views`). The views are one vectorised render (one program for both, not two)."""
-    return jax.vmap(iou_score, in_axes=(0, None, 0, 0, None, None))(_in_both(T_c1, T_c2_c1), mesh, o.cam, co, rc, S)
+    ious = jnp.stack([iou_score(T, mesh_f, o1.cam, co1, rc, S), iou_score(T_c2_c1 @ T, mesh_f, o2.cam, co2, rc, S)])
+    return T, ious
 
 
 def _ray(o: ViewObs):
@@ -249,12 +234,11 @@ def _joint_hypotheses(mesh_c: Mesh, o1: ViewObs, o2: ViewObs, rotations, T_c1_c2
     c_obj = 0.5 * (mesh_c.verts.min(0) + mesh_c.verts.max(0))
     poses = jax.vmap(lambda R: geo.make_pose(R, p - R @ c_obj))(rotations)
     T_c2_c1 = geo.pose_inverse(T_c1_c2)
-    o = _stack_views(o1, o2)
-    crops = jax.vmap(crop_from_bbox, in_axes=(0, None, None))(o.bbox, S, rc.crop_margin)
-    co = jax.vmap(crop_obs, in_axes=(0, 0, None, None))(o, crops, S, False)
+    co1 = crop_obs(o1, crop_from_bbox(o1.bbox, S, rc.crop_margin), S, False)
+    co2 = crop_obs(o2, crop_from_bbox(o2.bbox, S, rc.crop_margin), S, False)
 
     def score(T):
-        return jnp.sum(_ious_both(T, mesh_c, o, co, T_c2_c1, rc, S))
+        return iou_score(T, mesh_c, o1.cam, co1, rc, S) + iou_score(T_c2_c1 @ T, mesh_c, o2.cam, co2, rc, S)
 
     sc = jax.lax.map(score, poses, batch_size=min(rc.hyp_batch, poses.shape[0]))
     sc = jnp.where(jnp.isfinite(sc), sc, -1.0)
@@ -266,10 +250,9 @@ def _joint_hypotheses(mesh_c: Mesh, o1: ViewObs, o2: ViewObs, rotations, T_c1_c2
 
 def _scores_at(T_c1, mesh_f, o1, o2, T_c2_c1, rc):
     S = rc.fine_size
-    o = _stack_views(o1, o2)
-    crops = jax.vmap(view_crop, in_axes=(0, 0, None, None, None))(o, _in_both(T_c1, T_c2_c1), mesh_f, S, rc.crop_margin)
-    co = jax.vmap(crop_obs, in_axes=(0, 0, None, None))(o, crops, S, False)
-    return _ious_both(T_c1, mesh_f, o, co, T_c2_c1, rc, S)
+    co1 = crop_obs(o1, view_crop(o1, T_c1, mesh_f, S, rc.crop_margin), S, False)
+    co2 = crop_obs(o2, view_crop(o2, T_c2_c1 @ T_c1, mesh_f, S, rc.crop_margin), S, False)
+    return jnp.stack([iou_score(T_c1, mesh_f, o1.cam, co1, rc, S), iou_score(T_c2_c1 @ T_c1, mesh_f, o2.cam, co2, rc, S)])
 
 
 def _turns_about_z(angles_deg) -> np.ndarray:
