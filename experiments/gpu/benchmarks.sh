@@ -6,6 +6,7 @@ for stage in ${STAGES:-track sim train unet}; do
   case $stage in
     track) cmd="python3 benchmarks/tracking.py --out $OUT/tracking.json";;
     trackc) cmd="python3 benchmarks/tracking.py --compile-only";;  # compile time alone (try NO_XLA_DEFAULTS=1)
+    trackv) cmd="bash experiments/gpu/track_variant.sh";;  # the same on a patched copy (PATCH=...; run after track)
     sim) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 1024 4096 16384 --steps 200";;
     sim4k) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200";;
     # the shipped push-shape options beside the earlier 20 line-search iterations, same machine
