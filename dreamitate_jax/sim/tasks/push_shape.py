@@ -283,11 +283,13 @@ def _box_corners(boxes, pose, thickness):
     return jnp.stack([wx, wy, wz], -1)
 
 
+@functools.partial(jax.jit, static_argnames=("view", "stride", "thickness"))
 def silhouette(boxes, pose, rig: StereoRig, view: int = 1, stride: int = 4, thickness: float = THICKNESS):
     """Mask ``(H / stride, W / stride)`` float32 of the shape at ``pose = (x, y, yaw)`` (world,
     resting on the table) seen by camera ``view``: union of the projected faces of its boxes,
     sampled at pixel centres ``(stride * i + (stride - 1) / 2)``.  Padding boxes (zero size) are
-    ignored.  ``vmap`` over ``pose`` / ``boxes`` for batches."""
+    ignored.  ``vmap`` over ``pose`` / ``boxes`` for batches. Jitted (``view``, ``stride`` and
+    ``thickness`` static): called eagerly, its scan over faces would be compiled on every call."""
     boxes = jnp.asarray(boxes, jnp.float32)
     corners = _box_corners(boxes, jnp.asarray(pose, jnp.float32), thickness)  # (K, 8, 3)
     uv = rig.project(corners, view)  # (K, 8, 2)
@@ -353,10 +355,12 @@ def object_pose(qpos_free):
     return jnp.concatenate([qpos_free[..., :2], yaw_from_quat(qpos_free[..., 3:7])[..., None]], -1)
 
 
+@functools.partial(jax.jit, static_argnames=("stride",))
 def metric(boxes, pose, target, symmetry: int, rig: StereoRig, stride: int = 4):
     """dict(iou, rot_err_deg) of the shape at ``pose (3,)`` vs ``target (3,)`` (camera-1 view).
 
-    Rotation error is the yaw difference modulo 360/symmetry deg, in [0, 180/symmetry]."""
+    Rotation error is the yaw difference modulo 360/symmetry deg, in [0, 180/symmetry]. Jitted
+    (``stride`` static; ``symmetry`` traced, so shapes of any symmetry share one program)."""
     m = silhouette(boxes, pose, rig, 1, stride)
     t = silhouette(boxes, target, rig, 1, stride)
     period = 2 * jnp.pi / symmetry
