@@ -140,21 +140,26 @@ def test_sigkill_and_resume_matches_uninterrupted(tmp_path):
     b = tmp_path / "B"
     (b / "checkpoints").mkdir(parents=True)
     shutil.copytree(a / "checkpoints" / "2", b / "checkpoints" / "2")
-    p = subprocess.Popen(common + ["--out", str(b), "--debug-step-sleep", "1.0"], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # B's output goes to a file, not a pipe: a pipe nobody reads fills up (64 KiB) and stalls the
+    # run when it logs much (with JAX_LOG_COMPILES=1 it never reached its step-4 checkpoint)
+    log_b = tmp_path / "B.log"
+    with open(log_b, "w") as fh:
+        p = subprocess.Popen(common + ["--out", str(b), "--debug-step-sleep", "1.0"], env=env, stdout=fh,
+                             stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.time() + 300
         while not (b / "checkpoints" / "4").is_dir():  # orbax renames the tmp folder on commit
-            assert p.poll() is None, p.stdout.read()
-            assert time.time() < deadline, "no checkpoint appeared"
+            assert p.poll() is None, log_b.read_text()
+            assert time.time() < deadline, "no checkpoint appeared:\n" + log_b.read_text()[-4000:]
             time.sleep(0.05)
         time.sleep(0.3)
         p.send_signal(signal.SIGKILL)
-        out_b = p.communicate(timeout=60)[0]
+        p.wait(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
+    out_b = log_b.read_text()
     assert p.returncode == -signal.SIGKILL
     assert f"resumed from {b / 'checkpoints' / '2'}" in out_b, out_b
     committed = sorted(int(q.name) for q in (b / "checkpoints").iterdir() if q.name.isdigit())
