@@ -86,7 +86,9 @@ def test_interrupted_collect_resumes_to_the_same_episodes(tmp_path):
     args = [sys.executable, "-m", "dreamitate_jax.collect", "--task", "sweeping", "--episodes", "3", "--out",
             str(out), "--size", "96x56", "--fps", "10", "--workers", "1", "--no-progress", "--seed", "5"]
     env = dict(os.environ, MUJOCO_GL="osmesa", JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
-    proc = subprocess.Popen(args, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = tmp_path / "collect.err"  # a file, not a pipe nobody reads (a full pipe stalls the run)
+    with open(err, "wb") as fh:
+        proc = subprocess.Popen(args, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=fh)
     try:
         deadline = time.time() + 120
         # kill it while episode 1 is being written (its temporary folder exists)
@@ -94,7 +96,7 @@ def test_interrupted_collect_resumes_to_the_same_episodes(tmp_path):
             if (out / "ep_000000").exists() and any(p.name.startswith("ep_000001.tmp-") for p in out.iterdir()):
                 break
             time.sleep(0.02)
-        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert proc.poll() is None, err.read_text(errors="replace")[-2000:]
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
