@@ -8,6 +8,6 @@ PATCH=${PATCH:-experiments/gpu/joint_views_vmap.patch}
 DST=/tmp/track_variant
 OUT=$(mkdir -p "${OUT:-out/gpu}" && cd "${OUT:-out/gpu}" && pwd)  # absolute: the benchmark runs in the copy
 rm -rf "$DST" && mkdir -p "$DST"
-tar --exclude=./.whl --exclude=./.whl_eval --exclude=./.gl --exclude=./data --exclude=./runs --exclude=./.git --exclude=./.venv --exclude=./.pytest_cache -cf - . | tar -xf - -C "$DST"
+tar --exclude=./.whl --exclude=./.whl_eval --exclude=./.gl --exclude=./data --exclude=./runs --exclude=./out --exclude=./.git --exclude=./.venv --exclude=./.pytest_cache -cf - . | tar -xf - -C "$DST"
 (cd "$DST" && patch -p1 -s < "$PATCH") || { echo "track_variant: $PATCH does not apply"; exit 1; }
 cd "$DST" && exec python3 benchmarks/tracking.py --out "$OUT/tracking_variant.json" "$@"
