@@ -16,9 +16,13 @@ frame (the empty scene; in a generated video, the input image):
    a warm-coloured tool (the yellow pusher's, at 45% of its brightness) fall inside the box.
 3. **Colour segmentation** when the tool's RGB is known: pixels within ``hue_tol`` degrees of the
    tool's hue with saturation within ``sat_tol`` of it and value from ``min(v - val_tol,
-   shade_frac * v)`` (faces in shade) to ``v + val_tol`` of the tool's value ``v`` (for an
-   achromatic tool, saturation < 0.25 -- hue is meaningless -- only value and low saturation are
-   tested). The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
+   shade_frac * v)`` (faces in shade) to ``v + val_tol`` of the tool's value ``v``; darker,
+   down to ``deep_shade_frac * v`` (faces in deep shade: the pusher's paddle and the dark side of
+   its shaft render at 20-30% of its colour), only with a saturation within
+   ``deep_shade_sat_tol`` of the tool's -- shading scales RGB and keeps the saturation, while a
+   rim pixel mixed with a grey or dark table loses it, so a deep-shaded face is told from a
+   partly covered rim (for an achromatic tool, saturation < 0.25 -- hue is meaningless -- only
+   value and low saturation are tested). The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
    skin-coloured).
 4. **Morphological clean-up** (opening then closing with elliptical kernels of diameter
    ``open_px`` / ``close_px``),
@@ -59,6 +63,8 @@ class DetectConfig:
     sat_tol: float = 0.35
     val_tol: float = 0.45
     shade_frac: Optional[float] = 0.35
+    deep_shade_frac: Optional[float] = 0.15
+    deep_shade_sat_tol: float = 0.1
     rim_px: int = 1
     open_px: int = 3
     close_px: int = 5
@@ -129,7 +135,11 @@ def color_mask(img, tool_rgb: Sequence[float], cfg: DetectConfig = DetectConfig(
     if ts < 0.25:  # achromatic tool: hue undefined
         return (np.abs(v - tv) <= cfg.val_tol) & (s <= max(0.25, ts + 0.15))
     lo = tv - cfg.val_tol if cfg.shade_frac is None else min(tv - cfg.val_tol, cfg.shade_frac * tv)
-    return _hue_sat_match(hsv, (th, ts, tv), cfg) & (v >= lo) & (v <= tv + cfg.val_tol)
+    hs = _hue_sat_match(hsv, (th, ts, tv), cfg)
+    out = hs & (v >= lo) & (v <= tv + cfg.val_tol)
+    if cfg.deep_shade_frac is not None:
+        out |= hs & (v >= cfg.deep_shade_frac * tv) & (v < lo) & (s >= ts - cfg.deep_shade_sat_tol)
+    return out
 
 
 def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.ndarray:

@@ -153,3 +153,43 @@ def test_shaded_faces_of_a_warm_tool_and_its_rim():
     rim = (cov > 0) & (cov < 0.5)
     assert rim.sum() > 40 and not d.ignore[rim].any()  # the rim is background
     assert (d.mask & hand).sum() == 0 and d.ignore[hand & ~d.mask].mean() > 0.95  # the hand: unknown
+
+
+def test_deep_shade_keeps_the_tools_saturation_a_mixed_rim_does_not():
+    """A yellow tool whose far face is in deep shade (25% of its colour: below ``shade_frac``, as
+    the pusher's paddle and the shaft's dark side are in MuJoCo's renders) on a dark grey table,
+    drawn at 4x and area-downscaled. Shading scales RGB and keeps the saturation; a rim pixel
+    mixed with the grey table loses it. So the deep face is tool (with ``deep_shade_frac`` off
+    it is lost: background next to the mask, which shrinks the fitted silhouette), while the
+    rim pixels covered less than half -- of either face -- stay out. Reference: the 4x drawing's
+    coverage per pixel."""
+    s = 4
+    lit, deep = np.array([242, 217, 26]), np.array([242, 217, 26]) * 0.25
+    table = (20, 20, 22)
+    big_bg = np.empty((H * s, W * s, 3), np.float64)
+    big_bg[:] = table
+    big = big_bg.copy()
+    face_a = np.array([[40, 40], [120, 34], [121, 50], [41, 56]]) * s
+    face_b = np.array([[41, 56], [121, 50], [118, 62], [44, 68]]) * s
+    cv2.fillPoly(big, [face_a], lit.tolist())
+    cv2.fillPoly(big, [face_b], deep.tolist())
+    cov, cov_b = np.zeros((H * s, W * s)), np.zeros((H * s, W * s))
+    cv2.fillPoly(cov, [face_a, face_b], 1.0)
+    cv2.fillPoly(cov_b, [face_b], 1.0)
+    down = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
+    img, bg = np.round(down(big)).astype(np.uint8), np.round(down(big_bg)).astype(np.uint8)
+    cov, cov_b = down(cov), down(cov_b)
+    cfg = DetectConfig()
+    tv = 242 / 255
+    assert cfg.deep_shade_frac * tv < 0.25 * tv < cfg.shade_frac * tv  # the premise: only the new rule admits it
+    d = detect_tool(img, bg, tool_rgb=tuple(lit))
+    inner_b = cov_b > 0.99
+    assert inner_b.sum() > 300 and d.mask[inner_b].mean() > 0.97  # the deep face (morphology rounds corners)
+    assert _iou(d.mask, cov > 0.5) > 0.95, _iou(d.mask, cov > 0.5)
+    mixed = (cov > 0) & (cov < 0.3)
+    assert mixed.sum() > 40 and not d.mask[mixed].any()  # rims covered less than 30%: out
+    off = detect_tool(img, bg, tool_rgb=tuple(lit), cfg=DetectConfig(deep_shade_frac=None))
+    assert off.mask[inner_b].mean() < 0.3  # without the rule the deep face is lost
+    # colour segmentation alone (no background) follows the same rule
+    cm = color_mask(img, tuple(lit))
+    assert cm[inner_b].mean() > 0.97 and cm[(cov == 0)].mean() < 0.01
