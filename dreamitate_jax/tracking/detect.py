@@ -22,8 +22,8 @@ frame (the empty scene; in a generated video, the input image):
    ``deep_shade_sat_tol`` of the tool's -- shading scales RGB and keeps the saturation, while a
    rim pixel mixed with a grey or dark table loses it, so a deep-shaded face is told from a
    partly covered rim (for an achromatic tool, saturation < 0.25 -- hue is meaningless -- only
-   value and low saturation are tested). The tool mask is then foreground AND colour (AND NOT skin, unless the tool itself is
-   skin-coloured).
+   value and low saturation are tested). The tool mask is then foreground AND colour (AND NOT
+   skin, unless the tool itself is skin-coloured).
 4. **Morphological clean-up** (opening then closing with elliptical kernels of diameter
    ``open_px`` / ``close_px``),
    **largest connected component**, plus any other component at least ``keep_frac`` of its area

@@ -118,6 +118,33 @@ def test_foreground_matches_the_per_pixel_formula_and_threads_change_nothing():
     assert one[3][1:].all()
 
 
+YELLOW = np.array([242, 217, 26])  # the pusher's colour
+FACE_A = np.array([[40, 40], [120, 34], [121, 50], [41, 56]])  # slanted edges: rim pixels of every coverage
+
+
+def _two_face_tool(shade, face_b, hand=None, s=4):
+    """A yellow tool with a lit face ``FACE_A`` and a face ``face_b`` at ``shade`` of its colour on
+    a dark grey table, optionally a skin-coloured hand ellipse ``(centre, axes)``, drawn at ``s``x
+    and area-downscaled (so rim pixels are partly covered). Returns ``(img, bg, coverage of the
+    tool, coverage of face_b, hand coverage)``, coverages per pixel from the ``s``x drawing."""
+    big_bg = np.empty((H * s, W * s, 3), np.float64)
+    big_bg[:] = (20, 20, 22)
+    big = big_bg.copy()
+    fa, fb = FACE_A * s, np.asarray(face_b) * s
+    cv2.fillPoly(big, [fa], YELLOW.tolist())
+    cv2.fillPoly(big, [fb], (YELLOW * shade).tolist())
+    cov, cov_b, cov_h = (np.zeros((H * s, W * s)) for _ in range(3))
+    cv2.fillPoly(cov, [fa, fb], 1.0)
+    cv2.fillPoly(cov_b, [fb], 1.0)
+    if hand is not None:
+        (cx, cy), (ax, ay) = hand
+        cv2.ellipse(big, (cx * s, cy * s), (ax * s, ay * s), 0, 0, 360, SKIN, -1)
+        cv2.ellipse(cov_h, (cx * s, cy * s), (ax * s, ay * s), 0, 0, 360, 1.0, -1)
+    down = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
+    img, bg = np.round(down(big)).astype(np.uint8), np.round(down(big_bg)).astype(np.uint8)
+    return img, bg, down(cov), down(cov_b), down(cov_h)
+
+
 def test_shaded_faces_of_a_warm_tool_and_its_rim():
     """A yellow tool (the pusher's colour) with a lit and a shaded face on a dark table, drawn at
     4x and area-downscaled (so its rim pixels are partly covered), held by a skin-coloured hand.
@@ -125,31 +152,14 @@ def test_shaded_faces_of_a_warm_tool_and_its_rim():
     and saturation), so it is in the mask and not given up as unknown. The rim pixels covered
     less than half -- which changed, but fail the colour test -- are background, not unknown.
     Reference: the tool's coverage per pixel from the 4x OpenCV drawing."""
-    s = 4
-    lit, shade = np.array([242, 217, 26]), np.array([242, 217, 26]) * 0.45
-    table = (20, 20, 22)
-    big_bg = np.empty((H * s, W * s, 3), np.float64)
-    big_bg[:] = table
-    big = big_bg.copy()
-    face_a = np.array([[40, 40], [120, 34], [121, 50], [41, 56]]) * s  # slanted edges: rim pixels of every coverage
-    face_b = np.array([[41, 56], [121, 50], [118, 60], [44, 66]]) * s
-    cv2.fillPoly(big, [face_a], lit.tolist())
-    cv2.fillPoly(big, [face_b], shade.tolist())
-    cv2.ellipse(big, (150 * s, 48 * s), (22 * s, 14 * s), 0, 0, 360, SKIN, -1)  # the hand, off the tool's end
-    cov = np.zeros((H * s, W * s), np.float64)
-    cv2.fillPoly(cov, [face_a, face_b], 1.0)
-    hand_big = np.zeros((H * s, W * s), np.float64)
-    cv2.ellipse(hand_big, (150 * s, 48 * s), (22 * s, 14 * s), 0, 0, 360, 1.0, -1)
-    down = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
-    img, bg = np.round(down(big)).astype(np.uint8), np.round(down(big_bg)).astype(np.uint8)
-    cov, hand = down(cov), down(hand_big) > 0
-    assert skin_mask(np.round(shade)[None, None].astype(np.uint8))[0, 0]  # the premise
-    d = detect_tool(img, bg, tool_rgb=tuple(lit))
+    img, bg, cov, cov_b, cov_h = _two_face_tool(0.45, [[41, 56], [121, 50], [118, 60], [44, 66]],
+                                                hand=((150, 48), (22, 14)))  # the hand, off the tool's end
+    hand = cov_h > 0
+    assert skin_mask(np.round(YELLOW * 0.45)[None, None].astype(np.uint8))[0, 0]  # the premise
+    d = detect_tool(img, bg, tool_rgb=tuple(YELLOW))
     ref = cov > 0.5  # (the shaded face's half-covered rim is as dark as a shadow: left out)
     assert _iou(d.mask, ref) > 0.97, _iou(d.mask, ref)
-    shaded = np.zeros((H * s, W * s), np.float64)
-    cv2.fillPoly(shaded, [face_b], 1.0)
-    assert d.mask[down(shaded) > 0.99].mean() > 0.97  # the shaded face (morphology rounds its corners)
+    assert d.mask[cov_b > 0.99].mean() > 0.97  # the shaded face (morphology rounds its corners)
     rim = (cov > 0) & (cov < 0.5)
     assert rim.sum() > 40 and not d.ignore[rim].any()  # the rim is background
     assert (d.mask & hand).sum() == 0 and d.ignore[hand & ~d.mask].mean() > 0.95  # the hand: unknown
@@ -160,36 +170,20 @@ def test_deep_shade_keeps_the_tools_saturation_a_mixed_rim_does_not():
     the pusher's paddle and the shaft's dark side are in MuJoCo's renders) on a dark grey table,
     drawn at 4x and area-downscaled. Shading scales RGB and keeps the saturation; a rim pixel
     mixed with the grey table loses it. So the deep face is tool (with ``deep_shade_frac`` off
-    it is lost: background next to the mask, which shrinks the fitted silhouette), while the
-    rim pixels covered less than half -- of either face -- stay out. Reference: the 4x drawing's
+    it is lost: background next to the mask, which shrinks the fitted silhouette), while rim
+    pixels covered less than 30% -- of either face -- stay out. Reference: the 4x drawing's
     coverage per pixel."""
-    s = 4
-    lit, deep = np.array([242, 217, 26]), np.array([242, 217, 26]) * 0.25
-    table = (20, 20, 22)
-    big_bg = np.empty((H * s, W * s, 3), np.float64)
-    big_bg[:] = table
-    big = big_bg.copy()
-    face_a = np.array([[40, 40], [120, 34], [121, 50], [41, 56]]) * s
-    face_b = np.array([[41, 56], [121, 50], [118, 62], [44, 68]]) * s
-    cv2.fillPoly(big, [face_a], lit.tolist())
-    cv2.fillPoly(big, [face_b], deep.tolist())
-    cov, cov_b = np.zeros((H * s, W * s)), np.zeros((H * s, W * s))
-    cv2.fillPoly(cov, [face_a, face_b], 1.0)
-    cv2.fillPoly(cov_b, [face_b], 1.0)
-    down = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
-    img, bg = np.round(down(big)).astype(np.uint8), np.round(down(big_bg)).astype(np.uint8)
-    cov, cov_b = down(cov), down(cov_b)
+    img, bg, cov, cov_b, _ = _two_face_tool(0.25, [[41, 56], [121, 50], [118, 62], [44, 68]])
     cfg = DetectConfig()
-    tv = 242 / 255
-    assert cfg.deep_shade_frac * tv < 0.25 * tv < cfg.shade_frac * tv  # the premise: only the new rule admits it
-    d = detect_tool(img, bg, tool_rgb=tuple(lit))
+    assert cfg.deep_shade_frac < 0.25 < cfg.shade_frac  # the premise: only the new rule admits the face
+    d = detect_tool(img, bg, tool_rgb=tuple(YELLOW))
     inner_b = cov_b > 0.99
     assert inner_b.sum() > 300 and d.mask[inner_b].mean() > 0.97  # the deep face (morphology rounds corners)
     assert _iou(d.mask, cov > 0.5) > 0.95, _iou(d.mask, cov > 0.5)
     mixed = (cov > 0) & (cov < 0.3)
     assert mixed.sum() > 40 and not d.mask[mixed].any()  # rims covered less than 30%: out
-    off = detect_tool(img, bg, tool_rgb=tuple(lit), cfg=DetectConfig(deep_shade_frac=None))
+    off = detect_tool(img, bg, tool_rgb=tuple(YELLOW), cfg=DetectConfig(deep_shade_frac=None))
     assert off.mask[inner_b].mean() < 0.3  # without the rule the deep face is lost
     # colour segmentation alone (no background) follows the same rule
-    cm = color_mask(img, tuple(lit))
+    cm = color_mask(img, tuple(YELLOW))
     assert cm[inner_b].mean() > 0.97 and cm[(cov == 0)].mean() < 0.01
