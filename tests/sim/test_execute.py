@@ -113,6 +113,7 @@ def test_velocity_feed_forward_removes_the_servo_lag():
     T = np.tile(np.eye(4), (7, 1, 1))
     T[:, :3, :3] = ps.TOOL_DOWN
     T[:, :3, 3] = np.stack([np.linspace(-0.1, 0.1, 7), np.zeros(7), np.full(7, 0.12)], -1)
+    fk = jax.jit(jax.vmap(lambda q: ik.flange_pose(h[0].kin, q)))
     errs = {}
     for ff in (True, False):
         cfg = ex.ExecConfig(waypoint_hz=6.0, velocity_ff=ff, settle_s=0.0)
@@ -123,15 +124,16 @@ def test_velocity_feed_forward_removes_the_servo_lag():
         steps = [int(round(cfg.approach_s / mj.opt.timestep))] + [n_sub] * 6
         ref = ex.servo_targets(q_knots, steps, mj.opt.timestep)
         ctrl = ex.servo_targets(q_knots, steps, mj.opt.timestep, kp if ff else None, kv)
-        e = []
+        q_act, q_ref = [], []
         for i, c in enumerate(ctrl):
             d.ctrl[list(h[0].ctrladr)] = c
             mujoco.mj_step(mj, d)
             if i >= steps[0] + steps[1]:  # in the sweep
-                fa = ik.flange_pose(h[0].kin, jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32))
-                fr = ik.flange_pose(h[0].kin, jnp.asarray(ref[i], jnp.float32))
-                e.append(float(jnp.linalg.norm(fa[:3, 3] - fr[:3, 3])))
-        errs[ff] = np.median(e)
+                q_act.append(d.qpos[list(h[0].qadr)].copy())
+                q_ref.append(ref[i])
+        # the flange of the servoed and of the planned joints, all sweep steps in one jitted call
+        fa, fr = (fk(jnp.asarray(np.stack(q), jnp.float32)) for q in (q_act, q_ref))
+        errs[ff] = float(np.median(np.linalg.norm(np.asarray(fa[:, :3, 3] - fr[:, :3, 3]), axis=-1)))
     assert errs[True] < 3e-3 < 1e-2 < errs[False], errs
 
 
