@@ -18,6 +18,9 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	  echo "installing libosmesa6 (MuJoCo CPU rendering)"; \
 	  (apt-get update -qq && apt-get install -y -qq libosmesa6) >/dev/null; fi
 	$(BIN)/python -m pip install -q -e '.[test,parity]'
+	@# LeRobot's port of the Diffusion Policy UNet is the baseline's parity reference; only its source is
+	@# needed (tests/policy/test_diffusion_policy.py), not its many dependencies
+	$(BIN)/python -m pip install -q --no-deps lerobot==0.4.4
 	@touch $@
 
 setup: $(VENV)/.installed
