@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("train-video", add_help=False,
                    help="fine-tune / train the stereo video model (dreamitate train-video --help for its flags)")
 
+    sub.add_parser("train-policy", add_help=False,
+                   help="train the Diffusion Policy baseline (dreamitate train-policy --help for its flags)")
+
     sub.add_parser("collect", add_help=False,
                    help="record simulated stereo demonstrations (dreamitate collect --help for its flags)")
 
@@ -119,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_DELEGATED = {"train-video": ".video.train_cli", "collect": ".collect", "evaluate": ".evaluate"}
+_DELEGATED = {"train-video": ".video.train_cli", "train-policy": ".policy.dp_train", "collect": ".collect",
+              "evaluate": ".evaluate"}
 
 
 def main(argv=None) -> int:

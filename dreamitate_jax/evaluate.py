@@ -476,7 +476,7 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
             ok = bool(plan.usable[s])
             tr.plans[r].append(dict(T_world_tool=plan.T_world_tool[s], T_cam1_tool=plan.T_cam1_tool[s],
                                     valid=plan.valid[s], score=plan.score[s], usable=ok))
-            if chunk == 0:  # the first plan of each rollout (for the figure)
+            if chunk == 0 and plan.video.shape[1] > 0:  # the first plan's video (the baseline dreams none)
                 tr.videos.append(plan.video[s])
             rec = dict(chunk=chunk, usable=ok, attempts=attempts, reason=plan.reason[s],
                        n_valid=int(plan.valid[s].sum()), mean_score=float(np.mean(plan.score[s])))
@@ -623,7 +623,7 @@ def _summarise(finished, cfg, policy, backend, checkpoint, seconds, timers, cam,
     n_plans = sum(len(ro["chunks"]) for rec in recs for ro in rec["rollouts"])
     n_skipped = sum(1 for f in flagged if f.get("skipped"))
     return dict(
-        task=cfg.task, policy="dreamitate", split=cfg.split, trials=len(recs), samples=cfg.samples, chunks=cfg.chunks,
+        task=cfg.task, policy=getattr(policy, "name", "dreamitate"), split=cfg.split, trials=len(recs), samples=cfg.samples, chunks=cfg.chunks,
         seed=cfg.seed, checkpoint=checkpoint, fingerprint=fp,
         mIoU=float(np.mean([r["iou"] for r in recs])), mean_rot_err_deg=float(np.mean([r["rot_err_deg"] for r in recs])),
         start_mIoU=float(np.mean([r["start"]["iou"] for r in recs])),
@@ -754,10 +754,12 @@ def execution_frames(tr: _Trial, r: int) -> np.ndarray:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dreamitate evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="push_shape", help="task (evaluable: push_shape)")
-    p.add_argument("--policy", default="dreamitate", choices=("dreamitate",), help="policy to evaluate")
+    p.add_argument("--policy", default="dreamitate", choices=("dreamitate", "diffusion_policy"),
+                   help="dreamitate (a video-model pack) or diffusion_policy (the baseline, dreamitate train-policy)")
     p.add_argument("--split", default="test", help="scene split: test (held-out objects) or train")
     p.add_argument("--trials", type=int, default=32, help="number of scenes (paper: 32)")
-    p.add_argument("--checkpoint", required=True, help="model folder (model pack or diffusers SVD pipeline)")
+    p.add_argument("--checkpoint", required=True,
+                   help="model folder: a model pack or diffusers SVD pipeline; for diffusion_policy, RUN/policy")
     p.add_argument("--out", required=True, help="output folder (reruns skip finished trials)")
     p.add_argument("--samples", type=int, default=4, help="rollouts per trial, best of them scored (paper: 4)")
     p.add_argument("--chunks", type=int, default=2, help="executed plans per rollout, re-planning in between")
@@ -807,6 +809,27 @@ def load_policy(checkpoint: str, task: str, steps=None, guidance=None, max_batch
     return DreamitatePolicy.from_parts(PolicyConfig(**kw), pcfg, params), info
 
 
+def load_baseline(checkpoint: str, task: str, steps=None, max_batch=None):
+    """The Diffusion Policy baseline for ``task`` from a folder written by ``dreamitate
+    train-policy`` (``RUN/policy``), and its info. ``steps``: DDIM steps (default: the model's)."""
+    import dataclasses as dc
+
+    from .policy.diffusion_policy import DiffusionPolicy, load_policy as load_dp
+
+    adapter = task_adapter(task)
+    ck = Path(checkpoint)
+    if not ck.is_dir():
+        raise ValueError(f"--checkpoint: {ck} is not a folder (RUN/policy of dreamitate train-policy)")
+    dcfg, params, nz, info = load_dp(ck)
+    if info.get("task") not in (None, adapter.name):
+        raise ValueError(f"{ck}: trained for task {info.get('task')!r}, not {adapter.name!r}")
+    if steps is not None:
+        dcfg = dc.replace(dcfg, num_inference_steps=int(steps))
+    pol = DiffusionPolicy.from_parts(dcfg, params, nz, tool=adapter.tool, fps=float(info.get("fps", 6.0)),
+                                     max_batch=None if max_batch is None else int(max_batch))
+    return pol, info
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     args = build_parser().parse_args(argv)
@@ -816,7 +839,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         cam = parse_size(args.camera_size)
     adapter = task_adapter(args.task)
-    policy, info = load_policy(args.checkpoint, adapter.name, args.steps, args.guidance, args.max_batch)
+    if args.policy == "diffusion_policy":
+        policy, info = load_baseline(args.checkpoint, adapter.name, args.steps, args.max_batch)
+    else:
+        policy, info = load_policy(args.checkpoint, adapter.name, args.steps, args.guidance, args.max_batch)
     cfg = EvalConfig(task=adapter.name, split=args.split, trials=args.trials, seed=args.seed, samples=args.samples,
                      chunks=args.chunks, resample=args.resample, backend=args.backend, camera_size=cam,
                      target_overlay=_overlay_setting(args.target_overlay, info), block=args.block,
@@ -830,7 +856,8 @@ def print_results(res: dict, out) -> None:
     out = Path(out)
     print(f"[evaluate] {res['task']} ({res['split']}), {res['trials']} trials, best of {res['samples']} rollouts, "
           f"{res['chunks']} chunks: mIoU {res['mIoU']:.3f} (start {res['start_mIoU']:.3f}), "
-          f"rotation error {res['mean_rot_err_deg']:.1f} deg  [paper: 0.731 / 8.0 deg]")
+          f"rotation error {res['mean_rot_err_deg']:.1f} deg  [paper: "
+          + ("0.550 / 48.2 deg" if res.get("policy") == "diffusion_policy" else "0.731 / 8.0 deg") + "]")
     print(f"[evaluate] plans: {res['plans']}, flagged {res['flagged_plans']} (skipped {res['skipped_plans']}); "
           f"{res['seconds']['total_this_run']:.0f} s this run")
     print(f"[evaluate] results: {out / 'results.json'}; figures: {out / 'figures'}; videos: {out / 'videos'}")

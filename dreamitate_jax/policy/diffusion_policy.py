@@ -60,7 +60,7 @@ from .. import geometry as geo
 __all__ = [
     "DPConfig", "ResNet18", "ConditionalUnet1D", "DiffusionPolicyNet", "Normalizer",
     "squaredcos_betas", "alphas_cumprod", "add_noise", "ddim_timesteps", "ddim_step", "ddim_sample",
-    "encode_poses", "decode_poses", "preprocess_images", "init_params", "DPTrainState", "make_optimizer",
+    "encode_poses", "decode_poses", "preprocess_images", "init_params", "DPTrainState", "lr_schedule", "make_optimizer",
     "init_train_state", "ema_decay", "loss_fn", "train_step", "predict_actions",
     "convert_resnet_state_dict", "convert_unet1d_state_dict", "save_policy", "load_policy", "DiffusionPolicy",
     "IMAGENET_MEAN", "IMAGENET_STD",
@@ -499,16 +499,21 @@ def init_params(cfg: DPConfig, key) -> dict:
     return net.init(key, ims, x, jnp.zeros((1,), jnp.int32))["params"]
 
 
+def lr_schedule(lr: float, total_steps: int, warmup_steps: int) -> optax.Schedule:
+    """Linear warm-up from 0, then cosine decay to 0 at ``total_steps``."""
+    return optax.warmup_cosine_decay_schedule(0.0, lr, max(warmup_steps, 1), max(total_steps, warmup_steps + 1), 0.0)
+
+
 def make_optimizer(lr: float = 1e-4, total_steps: int = 100_000, warmup_steps: int = 500,
                    weight_decay: float = 1e-6, b1: float = 0.95, b2: float = 0.999) -> optax.GradientTransformation:
-    """AdamW with linear warm-up then cosine decay to 0 (the original's recipe)."""
-    sched = optax.warmup_cosine_decay_schedule(0.0, lr, max(warmup_steps, 1), max(total_steps, warmup_steps + 1), 0.0)
-    return optax.adamw(sched, b1=b1, b2=b2, eps=1e-8, weight_decay=weight_decay)
+    """AdamW on :func:`lr_schedule` (the original's recipe)."""
+    return optax.adamw(lr_schedule(lr, total_steps, warmup_steps), b1=b1, b2=b2, eps=1e-8, weight_decay=weight_decay)
 
 
 def init_train_state(cfg: DPConfig, key, tx: optax.GradientTransformation, params=None) -> DPTrainState:
-    params = init_params(cfg, key) if params is None else params
-    return DPTrainState(jnp.zeros((), jnp.int32), params, tx.init(params), jax.tree.map(jnp.asarray, params))
+    params = jax.jit(init_params, static_argnums=0)(cfg, key) if params is None else params
+    # the EMA copy gets its own buffers (a jitted step may donate the state)
+    return DPTrainState(jnp.zeros((), jnp.int32), params, tx.init(params), jax.tree.map(jnp.array, params))
 
 
 def ema_decay(step, power: float = 0.75, inv_gamma: float = 1.0, max_value: float = 0.9999, min_value: float = 0.0):
@@ -727,6 +732,10 @@ class DiffusionPolicy:
         dp, params, nz, info = load_policy(path)
         return cls.from_parts(dp, params, nz, tool=tool or info.get("tool", "pusher"),
                               fps=float(info.get("fps", 6.0)), **policy_overrides)
+
+    @property
+    def name(self) -> str:
+        return "diffusion_policy"
 
     def __post_init__(self):
         dp = self.dp

@@ -1,0 +1,97 @@
+"""Training the Diffusion Policy baseline: the dataset it builds from episodes, exact resume, export."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dreamitate_jax.camera import StereoRig
+from dreamitate_jax.data import episode as ep
+from dreamitate_jax.policy import diffusion_policy as dp
+from dreamitate_jax.policy import dp_train
+
+
+def _cfg():
+    return dp.DPConfig(width=48, height=28, crop_frac=0.9, stem_width=16, resnet_widths=(16, 16, 32, 32),
+                       down_dims=(32, 64), kernel_size=3, step_embed_dim=16, num_inference_steps=4)
+
+
+def _write_episodes(root, n=3):
+    """``n`` push-shape episodes, 13 frames at 6 fps (96x56): a coloured block whose place
+    differs per episode, and a tool sliding along x at its own height."""
+    rig = StereoRig.paper_default().crop_resize(96, 56)
+    rng = np.random.default_rng(0)
+    truth = []
+    for i in range(n):
+        f = np.zeros((13, 56, 96, 3), np.uint8)
+        f[:, 10:30, 10 + 20 * i:30 + 20 * i] = rng.integers(60, 255, 3)
+        T = np.tile(np.eye(4), (13, 1, 1, 1))
+        T[:, 0, :3, 3] = np.stack([np.linspace(-0.1, 0.1, 13), np.full(13, 0.05 * i), np.full(13, 0.02 + 0.01 * i)], -1)
+        ep.write_episode(root / f"ep_{i:06d}", f, f[:, ::-1].copy(), rig, fps=6.0, task="push_shape",
+                         tool_poses=ep.make_tool_poses(["pusher"], T, rig))
+        truth.append(np.linalg.inv(np.asarray(rig.T_world_cam1)) @ T[:, 0])
+    return rig, np.stack(truth)
+
+
+def test_dataset_holds_each_clip_first_pair_and_next_poses_in_camera_1(tmp_path):
+    _, truth = _write_episodes(tmp_path / "data")
+    ds = dp_train.load_dataset(tmp_path / "data", _cfg())
+    assert len(ds) == 3 and ds.images.shape == (3, 2, 28, 48, 3) and ds.task == "push_shape" and ds.tool == "pusher"
+    # the target: camera-1 poses of frames 1..12 (the packed clip's camera-1 frames)
+    np.testing.assert_allclose(ds.T_cam1_tool[:, :, 0], truth[:, 1:13], atol=1e-5)
+    assert not np.array_equal(ds.images[0], ds.images[1])
+    with pytest.raises(ValueError, match="no complete episodes"):
+        dp_train.load_dataset(tmp_path, _cfg())
+
+
+def test_batches_are_a_pure_function_of_seed_and_step():
+    a = [dp_train.batch_indices(3, s, 10, 4) for s in range(6)]
+    b = [dp_train.batch_indices(3, s, 10, 4) for s in range(6)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert sorted(np.concatenate(a[:2]).tolist()) == sorted(set(np.concatenate(a[:2]).tolist()))  # no repeat in an epoch
+    assert len(dp_train.batch_indices(0, 0, 3, 8)) == 8  # a dataset smaller than the batch
+
+
+def test_interrupted_training_resumes_to_the_uninterrupted_params_and_exports(tmp_path):
+    """A run cut after its step-60 checkpoint and resumed ends with the params of an uninterrupted
+    run, whose loss falls (test_diffusion_policy checks what a trained denoiser recovers)."""
+    _write_episodes(tmp_path / "data")
+    cfg = _cfg()
+    kw = dict(steps=120, batch=6, lr=5e-3, warmup=10, every=60, log_every=10, progress=False)
+    full_log = []
+    full = dp_train.train(tmp_path / "data", tmp_path / "full", cfg, **kw, log=full_log.append)
+    losses = [float(m.split("loss ")[1].split(",")[0]) for m in full_log if ": loss " in m]
+    assert len(losses) == 12 and np.mean(losses[-3:]) < 0.75 * np.mean(losses[:2]), losses
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_3(msg):
+        if "step 60:" in msg:
+            raise Stop
+
+    with pytest.raises(Stop):
+        dp_train.train(tmp_path / "data", tmp_path / "cut", cfg, **kw, log=stop_at_3)
+    assert not (tmp_path / "cut" / "policy").exists()
+    lines = []
+    cut = dp_train.train(tmp_path / "data", tmp_path / "cut", cfg, **kw, log=lines.append)
+    assert any("resumed at step 60" in m for m in lines)
+    c1, p1, n1, i1 = dp.load_policy(full)
+    c2, p2, n2, i2 = dp.load_policy(cut)
+    assert c1 == c2 == cfg and i1 == i2 and i1["tool"] == "pusher" and i1["task"] == "push_shape"
+    from dreamitate_jax.video.weights import flatten_params
+
+    f1, f2 = flatten_params(p1), flatten_params(p2)
+    assert f1.keys() == f2.keys()
+    for k in f1:
+        np.testing.assert_array_equal(np.asarray(f1[k]), np.asarray(f2[k]), err_msg=k)
+    np.testing.assert_array_equal(n1.lo, n2.lo)
+    # the normaliser covers the dataset's actions
+    acts = np.asarray(dp.encode_poses(dp_train.load_dataset(tmp_path / "data", cfg).T_cam1_tool))
+    np.testing.assert_allclose(n1.lo, acts.reshape(-1, 9).min(0), atol=1e-6)
+    # another model in the same folder is refused
+    other = dp.DPConfig(**{**cfg.to_dict(), "down_dims": (32, 32)})
+    with pytest.raises(ValueError, match="another model"):
+        dp_train.train(tmp_path / "data", tmp_path / "cut", other, **kw, log=lambda m: None)
+    assert json.loads((tmp_path / "full" / "run.json").read_text())["clips"] == 3
