@@ -95,3 +95,30 @@ def test_interrupted_training_resumes_to_the_uninterrupted_params_and_exports(tm
     with pytest.raises(ValueError, match="another model"):
         dp_train.train(tmp_path / "data", tmp_path / "cut", other, **kw, log=lambda m: None)
     assert json.loads((tmp_path / "full" / "run.json").read_text())["clips"] == 3
+
+
+def test_evaluate_runs_the_baseline_in_the_harness(tmp_path, capsys):
+    """`dreamitate evaluate --policy diffusion_policy` on one held-out scene with an untrained
+    baseline: the harness plans, checks (an untrained model's jumpy plans are flagged and never
+    executed), scores, and draws the figure without a video panel."""
+    import jax
+
+    from dreamitate_jax import evaluate as ev
+
+    cfg = dp.DPConfig(width=192, height=112, stem_width=16, resnet_widths=(16, 16, 32, 32), down_dims=(32, 64),
+                      kernel_size=3, step_embed_dim=16, num_inference_steps=4)
+    lo = np.array([-0.15, -0.1, 0.6] + [-1] * 6, np.float32)
+    nz = dp.Normalizer(lo, lo + np.array([0.3, 0.2, 0.3] + [2] * 6, np.float32))
+    ck = dp.save_policy(tmp_path / "dp", cfg, dp.init_params(cfg, jax.random.PRNGKey(0)), nz,
+                        info=dict(task="push_shape", tool="pusher", fps=6.0, target_overlay=True))
+    out = tmp_path / "eval"
+    assert ev.main(["--task", "push_shape", "--policy", "diffusion_policy", "--checkpoint", str(ck), "--out", str(out),
+                    "--trials", "1", "--samples", "2", "--chunks", "1", "--no-progress", "--backend", "c"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["policy"] == "diffusion_policy" and res["trials"] == 1 and res["plans"] == 2
+    assert 0.0 <= res["mIoU"] <= 1.0
+    assert (out / "figures" / "trial_00000.png").stat().st_size > 0
+    assert "[paper: 0.550 / 48.2 deg]" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="trained for task"):
+        dp.save_policy(tmp_path / "dp2", cfg, dp.init_params(cfg, jax.random.PRNGKey(0)), nz, info=dict(task="sweeping"))
+        ev.load_baseline(str(tmp_path / "dp2"), "push_shape")
