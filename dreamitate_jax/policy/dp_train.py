@@ -66,17 +66,17 @@ class PolicyDataset:
 
 def _track_clip(clip, horizon: int, tool: str, width: int, height: int):
     """Tracked, fused camera-1 tool poses of a packed clip's first ``horizon`` frames, or a reason."""
-    from ..camera import Intrinsics, StereoRig
+    from ..camera import StereoRig
     from ..data.clips import clip_intrinsics
     from ..sim import tools
     from ..tracking.mesh import load_mesh
-    from .dreamitate import PolicyConfig, fill_invalid, make_track_fn, tool_rgb, unpack_stereo
+    from .dreamitate import (PolicyConfig, fill_invalid, make_track_fn, symmetry_rotations, tool_rgb, unpack_stereo,
+                             unwrap_symmetry)
 
     split = (len(clip.frames) + 1) // 2
     f1, f2 = unpack_stereo(clip.frames, split)
-    T12 = np.linalg.inv(np.asarray(clip.T_world_cam[0], np.float64)) @ np.asarray(clip.T_world_cam[1], np.float64)
-    rig = StereoRig(clip_intrinsics(clip, 1), clip_intrinsics(clip, 2), T12,
-                    T_world_cam1=np.asarray(clip.T_world_cam[0], np.float64))
+    rig = StereoRig(clip_intrinsics(clip, 1), clip_intrinsics(clip, 2), jnp.asarray(clip.T_world_cam[0], jnp.float32),
+                    jnp.asarray(clip.T_world_cam[1], jnp.float32))
     fn = make_track_fn(load_mesh(tools.tool_mesh_path(tool), "m"), tool_rgb(tool), size=(width, height), tool=tool)
     res = fn(f1[:horizon], f2[:horizon], rig, clip.cond_images[0], clip.cond_images[1])
     valid = np.asarray(res.valid, bool)
@@ -84,7 +84,15 @@ def _track_clip(clip, horizon: int, tool: str, width: int, height: int):
                         min_valid=max(1, horizon // 2))
     if valid.sum() < pcfg.min_valid:
         return None, f"tracking: {int(valid.sum())} of {horizon} frames"
-    return fill_invalid(np.asarray(res.T_cam1_tool, np.float64), valid, 0.0)[:, None], ""
+    # a symmetric tool (the pusher) may come back as its turned copy: continuous within the clip,
+    # and the same convention in every clip (of the equivalent poses, the one whose x axis points
+    # most along camera 1's x at the first tracked frame), so that targets do not flip between clips
+    S = symmetry_rotations(tool)
+    T = unwrap_symmetry(np.asarray(res.T_cam1_tool, np.float64), valid, S)
+    R0 = T[int(np.argmax(valid)), :3, :3]
+    k = int(np.argmax((R0[None] @ S)[:, 0, 0]))
+    T[:, :3, :3] = T[:, :3, :3] @ S[k]
+    return fill_invalid(T, valid, 0.0)[:, None], ""
 
 
 def load_dataset(root, cfg: dp.DPConfig, targets: str = "recorded", max_episodes: Optional[int] = None,
