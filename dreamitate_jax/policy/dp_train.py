@@ -278,6 +278,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     cfg = dp.DPConfig(**kw)
     ds = load_dataset(args.data, cfg, args.targets, args.max_episodes, progress=not args.no_progress)
     steps = args.steps if args.steps is not None else max(1, int(round(args.epochs * len(ds) / args.batch)))
-    train(args.data, args.out, cfg, steps=steps, batch=args.batch, lr=args.lr, warmup=min(args.warmup, steps // 2),
-          seed=args.seed, every=args.every, dataset=ds, progress=not args.no_progress)
+    try:
+        train(args.data, args.out, cfg, steps=steps, batch=args.batch, lr=args.lr, warmup=min(args.warmup, steps // 2),
+              seed=args.seed, every=args.every, dataset=ds, progress=not args.no_progress)
+    except FloatingPointError as e:  # a diverged run: its last good checkpoint stays, nothing is exported
+        print(f"dreamitate train-policy: {e} (the last checkpoint in {args.out}/checkpoints is kept)")
+        return 3
     return 0
