@@ -388,6 +388,31 @@ def atomic_write_npz(path, **arrays) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def atomic_write_folder(path, fill) -> Path:
+    """Create or replace the folder ``path`` atomically: ``fill(tmp)`` writes its contents into a
+    temporary sibling, which is then renamed onto ``path`` (an existing folder is moved aside
+    first and deleted after). On any exception the temporary folder is removed and ``path`` is
+    left as it was."""
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        fill(tmp)
+        old = None
+        if path.exists():
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder, fsync, rename)."""
     path = Path(path)

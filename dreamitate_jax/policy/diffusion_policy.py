@@ -45,7 +45,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
@@ -591,31 +590,23 @@ def convert_resnet_state_dict(state_dict: Mapping[str, np.ndarray], cfg: DPConfi
         return (k.startswith("fc.") or k.endswith(("running_mean", "running_var", "num_batches_tracked"))
                 or (has_bn_stats and is_norm(k)))
 
-    out = convert_state_dict(state_dict, tmpl if not has_bn_stats else _drop_norms(tmpl), ignore=ignore,
-                             source=source)
-    if has_bn_stats:
-        out = _merge(jax.tree.map(lambda s: np.ones(s.shape, np.float32), tmpl), out, zero_bias=True)
-    return out
+    out = convert_state_dict(state_dict, _drop_norms(tmpl) if has_bn_stats else tmpl, ignore=ignore, source=source)
+    return _with_fresh_norms(tmpl, out) if has_bn_stats else out
 
 
 def _drop_norms(tmpl):
-    def rec(node):
-        return {k: rec(v) for k, v in node.items()
-                if not (isinstance(v, Mapping) and (k.startswith("bn") or k == "downsample_1"))} \
-            if isinstance(node, Mapping) else node
-
-    return rec(tmpl)
+    return {k: _drop_norms(v) if isinstance(v, Mapping) else v for k, v in tmpl.items()
+            if not (isinstance(v, Mapping) and (k.startswith("bn") or k == "downsample_1"))}
 
 
-def _merge(fresh, loaded, zero_bias: bool):
+def _with_fresh_norms(tmpl, loaded):
+    """``loaded`` (no norm params) completed from ``tmpl`` with GroupNorms at scale 1, bias 0."""
     out = {}
-    for k, v in fresh.items():
+    for k, v in tmpl.items():
         if isinstance(v, Mapping):
-            out[k] = _merge(v, loaded.get(k, {}), zero_bias)
-        elif k in loaded:
-            out[k] = loaded[k]
+            out[k] = _with_fresh_norms(v, loaded.get(k, {}))
         else:
-            out[k] = np.zeros_like(v) if (zero_bias and k == "bias") else v
+            out[k] = loaded[k] if k in loaded else (np.ones if k == "scale" else np.zeros)(v.shape, np.float32)
     return out
 
 
@@ -647,32 +638,17 @@ def convert_unet1d_state_dict(state_dict: Mapping[str, np.ndarray], cfg: DPConfi
 def save_policy(path, cfg: DPConfig, params, normalizer: Normalizer, info: Optional[Mapping] = None) -> Path:
     """Write a policy folder atomically: ``config.json`` (the DPConfig, the normaliser, ``info``)
     and ``params.safetensors``."""
-    import shutil
-    import tempfile
-
+    from ..camera import atomic_write_folder
     from ..video.weights import save_params_safetensors
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    def fill(tmp: Path) -> None:
         save_params_safetensors(jax.device_get(params), tmp / "params.safetensors")
         doc = dict(format="dreamitate_jax.diffusion_policy", version=1, config=cfg.to_dict(),
                    normalizer=dict(lo=np.asarray(normalizer.lo).tolist(), hi=np.asarray(normalizer.hi).tolist()),
                    info=dict(info or {}))
         (tmp / "config.json").write_text(json.dumps(doc, indent=1))
-        old = None
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-        os.replace(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return path
+
+    return atomic_write_folder(path, fill)
 
 
 def load_policy(path):
@@ -746,14 +722,9 @@ class DiffusionPolicy:
         object.__setattr__(self, "_sample", jax.jit(jax.vmap(one, in_axes=(None, 0, 0))))
 
     def prepare(self, obs):
-        from ..realrig import prepare_stereo_pair
+        from .dreamitate import prepare_observation
 
-        im1, im2 = np.asarray(obs.image1), np.asarray(obs.image2)
-        for name, im in (("image1", im1), ("image2", im2)):
-            if im.ndim != 3 or im.shape[-1] != 3 or im.dtype != np.uint8:
-                raise ValueError(f"StereoObs.{name}: expected (H, W, 3) uint8 RGB, got {im.shape} {im.dtype}")
-        return prepare_stereo_pair(im1, im2, obs.rig, (self.cfg.width, self.cfg.height),
-                                   sources=("StereoObs.image1", "StereoObs.image2"))
+        return prepare_observation(obs, (self.cfg.width, self.cfg.height))
 
     def predict(self, images, keys) -> np.ndarray:
         """``images (B, 2, h, w, 3)`` uint8 at model size, ``keys (B, 2)`` -> camera-1 tool poses

@@ -64,25 +64,30 @@ class PolicyDataset:
         return len(self.images)
 
 
-def _track_clip(clip, horizon: int, tool: str, width: int, height: int):
-    """Tracked, fused camera-1 tool poses of a packed clip's first ``horizon`` frames, or a reason."""
-    from ..camera import StereoRig
-    from ..data.clips import clip_intrinsics
+@functools.lru_cache(maxsize=2)
+def _clip_tracker(tool: str, width: int, height: int):
+    """The policy's tracker for ``tool`` at ``width x height`` (mesh loaded and prepared once)."""
     from ..sim import tools
     from ..tracking.mesh import load_mesh
-    from .dreamitate import (PolicyConfig, fill_invalid, make_track_fn, symmetry_rotations, tool_rgb, unpack_stereo,
-                             unwrap_symmetry)
+    from .dreamitate import make_track_fn, tool_rgb
+
+    return make_track_fn(load_mesh(tools.tool_mesh_path(tool), "m"), tool_rgb(tool), size=(width, height), tool=tool)
+
+
+def _track_clip(clip, horizon: int, tool: str, width: int, height: int):
+    """Tracked, fused camera-1 tool poses ``(horizon, 1, 4, 4)`` of a packed clip's first
+    ``horizon`` frames, or ``(None, reason)`` when fewer than half of them were tracked."""
+    from ..camera import StereoRig
+    from ..data.clips import clip_intrinsics
+    from .dreamitate import fill_invalid, symmetry_rotations, unpack_stereo, unwrap_symmetry
 
     split = (len(clip.frames) + 1) // 2
     f1, f2 = unpack_stereo(clip.frames, split)
     rig = StereoRig(clip_intrinsics(clip, 1), clip_intrinsics(clip, 2), jnp.asarray(clip.T_world_cam[0], jnp.float32),
                     jnp.asarray(clip.T_world_cam[1], jnp.float32))
-    fn = make_track_fn(load_mesh(tools.tool_mesh_path(tool), "m"), tool_rgb(tool), size=(width, height), tool=tool)
-    res = fn(f1[:horizon], f2[:horizon], rig, clip.cond_images[0], clip.cond_images[1])
+    res = _clip_tracker(tool, width, height)(f1[:horizon], f2[:horizon], rig, clip.cond_images[0], clip.cond_images[1])
     valid = np.asarray(res.valid, bool)
-    pcfg = PolicyConfig(width=width, height=height, split=horizon + 1, num_frames=2 * horizon + 1,
-                        min_valid=max(1, horizon // 2))
-    if valid.sum() < pcfg.min_valid:
+    if valid.sum() < max(1, horizon // 2):
         return None, f"tracking: {int(valid.sum())} of {horizon} frames"
     # a symmetric tool (the pusher) may come back as its turned copy: continuous within the clip,
     # and the same convention in every clip (of the equivalent poses, the one whose x axis points

@@ -47,7 +47,7 @@ from ..camera import StereoRig
 
 __all__ = ["PolicyConfig", "StereoObs", "ActionPlan", "PlanCheck", "DreamitatePolicy", "make_generate_fn",
            "make_track_fn", "default_track_config", "tool_rgb", "unwrap_symmetry", "symmetry_rotations",
-           "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid"]
+           "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +145,18 @@ class ActionPlan(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- pure steps
+
+
+def prepare_observation(obs: StereoObs, size: tuple[int, int]):
+    """Check a camera-resolution observation and crop/resize it to the model's ``size = (w, h)``:
+    -> (image1, image2, rig at model resolution) (:func:`dreamitate_jax.realrig.prepare_stereo_pair`)."""
+    from ..realrig import prepare_stereo_pair
+
+    im1, im2 = np.asarray(obs.image1), np.asarray(obs.image2)
+    for name, im in (("image1", im1), ("image2", im2)):
+        if im.ndim != 3 or im.shape[-1] != 3 or im.dtype != np.uint8:
+            raise ValueError(f"StereoObs.{name}: expected (H, W, 3) uint8 RGB, got {im.shape} {im.dtype}")
+    return prepare_stereo_pair(im1, im2, obs.rig, size, sources=("StereoObs.image1", "StereoObs.image2"))
 
 
 def unpack_stereo(video, split: int = 13):
@@ -408,14 +420,7 @@ class DreamitatePolicy:
 
     def prepare(self, obs: StereoObs):
         """Observation at camera resolution -> (image1, image2 at model resolution, rig at model resolution)."""
-        from ..realrig import prepare_stereo_pair
-
-        im1, im2 = np.asarray(obs.image1), np.asarray(obs.image2)
-        for name, im in (("image1", im1), ("image2", im2)):
-            if im.ndim != 3 or im.shape[-1] != 3 or im.dtype != np.uint8:
-                raise ValueError(f"StereoObs.{name}: expected (H, W, 3) uint8 RGB, got {im.shape} {im.dtype}")
-        return prepare_stereo_pair(im1, im2, obs.rig, (self.cfg.width, self.cfg.height),
-                                   sources=("StereoObs.image1", "StereoObs.image2"))
+        return prepare_observation(obs, (self.cfg.width, self.cfg.height))
 
     def generate(self, images1, images2, keys) -> np.ndarray:
         """Model-resolution images ``(B, h, w, 3)`` and keys ``(B, 2)`` -> videos ``(B, T, h, w, 3)`` uint8

@@ -23,9 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -33,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..camera import atomic_write_folder
 from . import embedder as emb_lib
 from . import pipeline as pl
 from . import vae as vae_lib
@@ -136,22 +134,12 @@ def save_pack(path, cfg: pl.PipelineConfig, params: Mapping, *, info: Mapping[st
     meta = dict(format=FORMAT, version=VERSION, pipeline=config_to_dict(cfg), info=dict(info or {}),
                 params=dict(files=names, dtype=str(np_dtype), parts=parts,
                                                                      count=int(sum(a.size for a in arrays.values()))))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    def fill(tmp: Path) -> None:
         for name, shard in zip(names, shards):
             save_safetensors(shard, tmp / name, metadata={"format": FORMAT})
         (tmp / "pipeline.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
-        old = None
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-        os.replace(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    atomic_write_folder(path, fill)
     return [path / "pipeline.json"] + [path / n for n in names]
 
 
