@@ -23,7 +23,8 @@ For each trial (a test scene built from ``(seed, trial index)``):
 6. **score** -- push-shape (paper, Section 4 and Appendix B): after every chunk, the IoU of the
    object's camera-1 silhouette with the target's (at the paper's 1280x720 camera 1) and the
    rotation error; a rollout scores the step of highest IoU; a trial scores the best of its
-   rollouts (``push_shape.best_of``; the paper: best of 4).
+   rollouts (``push_shape.best_of``; the paper: best of 4). The other tasks: success of the
+   executed chunk (a trial succeeds if any rollout did).
 
 Outputs in ``--out``: ``trials/trial_<i>.json`` (+ ``.npz`` with plans and recorded states;
 a rerun skips finished trials), ``results.json`` (mIoU, mean rotation error, per trial,
@@ -31,8 +32,12 @@ flagged plans, seconds), ``figures/trial_<i>.png`` (the input image with the tar
 and the executed tool trajectory projected, above a strip of the generated stereo video), and
 ``videos/trial_<i>.mp4`` (the best rollout's execution rendered from the recorded states).
 
-Tasks plug in through :class:`TaskAdapter` (scene, metric, tool, shared-model key); only
-tasks with a demonstrator and a trained model are registered (push-shape).
+Tasks plug in through :class:`TaskAdapter` (scene, metric, tools, shared-model key, the
+paper's trial counts and Table 2 figures). All four are registered: push-shape (mIoU and
+rotation error over 32 trials, best of 4 rollouts of 2 chunks) and the success-rate tasks over
+40 trials of one rollout -- sweeping (a particle within 50 mm of the star), scooping (a particle
+in the empty bowl) and bimanual rotation (both grippers, each tracked on its own; both pads on
+the object throughout the turn, >= 25 deg counter-clockwise).
 """
 
 from __future__ import annotations
@@ -66,22 +71,44 @@ class TaskAdapter:
     """What the harness needs to know about a task.
 
     make_scene(key, split, rig) -> Scene; model_key(scene) -> str (trials with equal keys
-    share one MuJoCo model structure: batched together in MJX); score(scene, mj, qpos (nq,))
-    -> dict of floats (the task metric of a state); best(records) -> dict: a trial's score from
-    its rollouts' per-chunk records; overlay(image, scene, rig, view) -> image: what the
-    policy is shown besides the scene (e.g. a target mask), applied when enabled."""
+    share one MuJoCo model structure: batched together in MJX); score(scene, mj, q0 (nq,),
+    qpos_wp (N, nq)) -> dict of floats: the task metric of one executed chunk from its start
+    state ``q0`` and the states after each waypoint segment (the last one at rest; final-state
+    metrics read only that one, rotation's contact-throughout reads them all); best(records)
+    -> dict: a trial's score from its rollouts' per-chunk records; overlay(image, scene, rig,
+    view) -> image: what the policy is shown besides the scene (e.g. a target mask), applied
+    when enabled. tools: the tools' names, one per arm (in the scene's arm order); kind:
+    "success" (the paper's success rate over trials) or "push" (mIoU and rotation error);
+    samples / chunks: the paper's rollouts per trial and executed plans per rollout; trials:
+    the paper's number of test trials; paper: Table 2's figures per policy; plan_limits: the
+    :class:`~dreamitate_jax.policy.dreamitate.PolicyConfig` plausibility limits for the task's
+    plans (``max_step_m`` / ``max_step_deg`` per frame at the clip rate: the demonstrators'
+    fastest motion with a margin -- measured on 30 training demonstrations per task, the largest
+    steps are 115 mm / 116 deg (push-shape, a re-grip of the symmetric pusher), 60 mm / 32 deg
+    (rotation), 150 mm / 128 deg (scooping: the carry and the pour), 63 mm / 28 deg (sweeping))."""
 
     name: str
-    tool: str
+    tools: tuple
     make_scene: Callable
     model_key: Callable
     score: Callable
     best: Callable
     overlay: Optional[Callable] = None
     headline: tuple = ()
+    kind: str = "success"
+    samples: int = 1
+    chunks: int = 1
+    trials: int = 40
+    paper: dict = dataclasses.field(default_factory=dict)
+    plan_limits: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def tool(self) -> str:
+        """The tool of a one-arm task; for several arms, their names joined with '+'."""
+        return "+".join(self.tools)
 
 
-def _push_score(scene, mj, qpos, metric_rig=None):
+def _push_score(scene, mj, q0, qpos_wp, metric_rig=None):
     import jax.numpy as jnp
 
     from .camera import StereoRig
@@ -89,7 +116,7 @@ def _push_score(scene, mj, qpos, metric_rig=None):
 
     rig = StereoRig.paper_default() if metric_rig is None else metric_rig
     adr = mj.jnt_qposadr[mj.joint("shape_free").id]
-    pose = ps.object_pose(jnp.asarray(np.asarray(qpos)[adr:adr + 7], jnp.float32))
+    pose = ps.object_pose(jnp.asarray(np.asarray(qpos_wp)[-1, adr:adr + 7], jnp.float32))
     m = ps.metric(np.asarray(scene.meta["boxes"], np.float32), pose, jnp.asarray(scene.meta["target"], jnp.float32),
                   int(scene.meta["symmetry"]), rig)
     return dict(iou=float(m["iou"]), rot_err_deg=float(m["rot_err_deg"]),
@@ -122,27 +149,110 @@ def push_target_overlay(image, scene, rig, view):
     return ps.target_overlay(image, scene.meta["boxes"], scene.meta["target"], rig, view)
 
 
-def _push_scene(key, split, rig):
-    from .sim.tasks import push_shape as ps
+def _task_scene(task):
+    def make(key, split, rig):
+        from .sim.tasks import TASKS
 
-    return ps.make_scene(key, split, rig=rig)
+        return TASKS[task].make_scene(key, split, rig=rig)
+
+    return make
+
+
+def _free_adr(mj, names) -> list:
+    return [int(mj.jnt_qposadr[mj.joint(n).id]) for n in names]
+
+
+def _sweep_score(scene, mj, q0, qpos_wp):
+    """Sweeping (paper Section 4): any particle within 50 mm of the star's centre at the end."""
+    import jax.numpy as jnp
+
+    from .sim.tasks import sweeping as sw
+
+    adr = _free_adr(mj, [f"particle{i}_free" for i in range(sw.MAX_PARTICLES)])
+    xy = sw.particle_positions(jnp.asarray(np.asarray(qpos_wp)[-1]), adr)
+    m = sw.metric(xy, jnp.asarray(scene.meta["target"]), int(scene.meta["n_particles"]))
+    return dict(success=float(bool(m["success"])), min_dist_m=float(m["min_dist"]))
+
+
+def _scoop_score(scene, mj, q0, qpos_wp):
+    """Scooping (paper Section 4): any particle inside the empty bowl at the end."""
+    import jax.numpy as jnp
+
+    from .sim.tasks import scooping as so
+
+    adr = np.asarray(_free_adr(mj, [f"particle{i}_free" for i in range(int(scene.meta["n_particles"]))]))
+    p = np.asarray(qpos_wp)[-1][adr[:, None] + np.arange(3)[None]]
+    m = so.metric(jnp.asarray(p), scene.meta)
+    return dict(success=float(bool(m["success"])), n_transferred=float(m["n_transferred"]))
+
+
+def _rotation_score(scene, mj, q0, qpos_wp):
+    """Rotation (paper Section 4): both tools touch the object (a pad geom within 1 mm of it,
+    ``execute.touching_c``) at every recorded state inside the turn, and it turned >= 25 deg
+    counter-clockwise (``rotation.metric``)."""
+    import jax.numpy as jnp
+    import mujoco
+
+    from .sim import execute as ex
+    from .sim.tasks import push_shape as ps
+    from .sim.tasks import rotation as ro
+
+    adr = mj.jnt_qposadr[mj.joint("object_free").id]
+    states = np.concatenate([np.asarray(q0)[None], np.asarray(qpos_wp)], 0)
+    yaws = np.asarray(ps.yaw_from_quat(jnp.asarray(states[:, adr + 3:adr + 7])), np.float64)
+    obj_body = mj.body("object").id
+    obj = [g for g in range(mj.ngeom) if mj.geom_bodyid[g] == obj_body]
+    tools = [[g for g in range(mj.ngeom) if mj.geom(g).name.startswith(f"{mnt.prefix}tool_col")] for mnt in scene.arms]
+    d = mujoco.MjData(mj)
+    con = []
+    for q in states[1:]:
+        d.qpos[:] = q
+        mujoco.mj_forward(mj, d)
+        con.append([ex.touching_c(mj, d, t, obj) for t in tools])
+    con = np.asarray(con, bool).reshape(-1, 2)
+    m = ro.metric(jnp.asarray(yaws), jnp.asarray(con[:, 0]), jnp.asarray(con[:, 1]))
+    return dict(success=float(bool(m["success"])), turn_deg=float(m["turn_deg"]), kept_contact=float(bool(m["kept_contact"])))
+
+
+def _success_best(rollouts: list) -> dict:
+    """A trial succeeds when any of its rollouts reached success after any of its chunks (one
+    rollout of one chunk in the paper's success-rate tasks)."""
+    per = [float(max(c.get("success", 0.0) for c in r["chunks"])) for r in rollouts]
+    return dict(success=float(max(per)), rollout_success=per)
+
+
+_SUCCESS_PAPER = {  # Table 2: successes / 40 test trials
+    "rotation": dict(dreamitate=37, diffusion_policy=22),
+    "scooping": dict(dreamitate=34, diffusion_policy=22),
+    "sweeping": dict(dreamitate=37, diffusion_policy=5),
+}
+
+
+def _success_adapter(task, tools, score, headline, max_step_m, max_step_deg):
+    paper = {k: dict(success_rate=v / 40, successes=v, trials=40) for k, v in _SUCCESS_PAPER[task].items()}
+    return TaskAdapter(task, tuple(tools), _task_scene(task), lambda sc: task, score, _success_best,
+                       headline=("success",) + tuple(headline), paper=paper,
+                       plan_limits=dict(max_step_m=max_step_m, max_step_deg=max_step_deg))
 
 
 TASK_ADAPTERS = {
-    "push_shape": TaskAdapter("push_shape", "pusher", _push_scene, lambda sc: str(sc.meta["shape"]), _push_score,
-                              _push_best, push_target_overlay, headline=("iou", "rot_err_deg")),
+    "push_shape": TaskAdapter("push_shape", ("pusher",), _task_scene("push_shape"), lambda sc: str(sc.meta["shape"]),
+                              _push_score, _push_best, push_target_overlay, headline=("iou", "rot_err_deg"),
+                              kind="push", samples=4, chunks=2, trials=32,
+                              paper=dict(dreamitate=dict(mIoU=0.731, rot_err_deg=8.0),
+                                         diffusion_policy=dict(mIoU=0.550, rot_err_deg=48.2)),
+                              plan_limits=dict(max_step_m=0.12, max_step_deg=90.0)),
+    "rotation": _success_adapter("rotation", ("gripper_left", "gripper_right"), _rotation_score, ("turn_deg",),
+                                 0.09, 50.0),
+    "scooping": _success_adapter("scooping", ("scooper",), _scoop_score, ("n_transferred",), 0.2, 160.0),
+    "sweeping": _success_adapter("sweeping", ("brush",), _sweep_score, ("min_dist_m",), 0.09, 45.0),
 }
 
 
 def task_adapter(task: str) -> TaskAdapter:
     key = task.replace("-", "_")
     if key not in TASK_ADAPTERS:
-        from .sim.tasks import TASKS
-
-        if key in TASKS:
-            raise ValueError(f"--task: {task!r} has a scene but no demonstrator-trained video model to evaluate yet; "
-                             f"evaluable: {sorted(TASK_ADAPTERS)}")
-        raise ValueError(f"--task: unknown task {task!r}; evaluable: {sorted(TASK_ADAPTERS)}")
+        raise ValueError(f"--task: unknown task {task!r}; expected one of {sorted(TASK_ADAPTERS)}")
     return TASK_ADAPTERS[key]
 
 
@@ -247,10 +357,10 @@ class EvalConfig:
 
     task: str = "push_shape"
     split: str = "test"
-    trials: int = 32
+    trials: Optional[int] = None
     seed: int = 0
-    samples: int = 4
-    chunks: int = 2
+    samples: Optional[int] = None
+    chunks: Optional[int] = None
     resample: int = 1
     backend: str = "auto"
     camera_size: Optional[tuple] = None
@@ -259,6 +369,14 @@ class EvalConfig:
     figures: int = 4
     videos: int = 1
     progress: bool = True
+
+    def resolved(self) -> "EvalConfig":
+        """trials / samples / chunks left None take the task's paper settings (push-shape: 32
+        trials, best of 4 rollouts, 2 chunks; the success-rate tasks: 40 trials, 1 rollout, 1 chunk)."""
+        a = task_adapter(self.task)
+        pick = lambda v, d: d if v is None else int(v)
+        return dataclasses.replace(self, task=a.name, trials=pick(self.trials, a.trials),
+                                   samples=pick(self.samples, a.samples), chunks=pick(self.chunks, a.chunks))
 
     def fingerprint(self, policy_cfg, checkpoint=None) -> str:
         d = dict(checkpoint=None if checkpoint is None else os.path.abspath(str(checkpoint)), task=self.task,
@@ -299,7 +417,7 @@ class _Trial:
         self.records = [dict(chunks=[]) for _ in range(n_rollouts)]
         self.qpos_chunks = [[] for _ in range(n_rollouts)]
         self.plans = [[] for _ in range(n_rollouts)]
-        start = self.adapter.score(self.scene, self.mj, d0.qpos)
+        start = self.adapter.score(self.scene, self.mj, d0.qpos, d0.qpos[None])
         self.start_score = start
 
     def overlay(self, img, view):
@@ -362,8 +480,9 @@ class _Executor:
     def _run_c(self, tr, r, traj):
         from .sim import execute as ex
 
-        q, sols = ex.execute_c(tr.mj, tr.datas[r], tr.handles, np.asarray(traj)[None], self.cfg)
-        return dict(qpos_wp=q, reachable=np.asarray(sols[0].reachable), clamped=np.asarray(sols[0].clamped))
+        q, sols = ex.execute_c(tr.mj, tr.datas[r], tr.handles, arm_trajectories(traj, len(tr.handles)), self.cfg)
+        return dict(qpos_wp=q, reachable=np.all([np.asarray(s.reachable) for s in sols], 0),
+                    clamped=np.any([np.asarray(s.clamped) for s in sols], 0))
 
     def _run_mjx(self, key, jobs):
         import jax
@@ -381,7 +500,7 @@ class _Executor:
         mx, fn = self._jit[key]
         d0 = [mjx.put_data(tr.mj, tr.datas[r], impl="jax") for tr, r, _ in jobs]
         d0 = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *d0)
-        trajs = jnp.asarray(np.stack([np.asarray(t)[None] for _, _, t in jobs]), jnp.float32)
+        trajs = jnp.asarray(np.stack([arm_trajectories(t, len(tr.handles)) for tr, _, t in jobs]), jnp.float32)
         res = fn(mx, d0, trajs)
         qpos, qvel, ctrl = (np.asarray(a, np.float64) for a in (res.data.qpos, res.data.qvel, res.data.ctrl))
         act = np.asarray(res.data.act, np.float64)
@@ -394,9 +513,21 @@ class _Executor:
                 d.act[:] = act[i]
             d.time = float(tt[i])
             mujoco.mj_forward(tr.mj, d)
-            out.append(dict(qpos_wp=np.asarray(res.qpos_wp[i], np.float64), reachable=np.asarray(res.reachable[i, 0]),
-                            clamped=np.asarray(res.clamped[i, 0])))
+            out.append(dict(qpos_wp=np.asarray(res.qpos_wp[i], np.float64), reachable=np.asarray(res.reachable[i]).all(0),
+                            clamped=np.asarray(res.clamped[i]).any(0)))
         return out
+
+
+def arm_trajectories(T_world_tool, n_arms: int) -> np.ndarray:
+    """A plan's trajectory -- ``(T, 4, 4)`` for one tool, ``(T, K, 4, 4)`` for K (the scene's arm
+    order) -- as the executor's ``(K, T, 4, 4)``."""
+    T = np.asarray(T_world_tool)
+    if T.ndim == 3:
+        T = T[:, None]
+    if T.ndim != 4 or T.shape[1] != n_arms or T.shape[-2:] != (4, 4):
+        raise ValueError(f"plan trajectory: expected (T, {n_arms}, 4, 4) poses for {n_arms} arm(s)"
+                         + (" or (T, 4, 4)" if n_arms == 1 else "") + f", got {T.shape}")
+    return np.swapaxes(T, 0, 1)
 
 
 def resolve_backend(backend: str) -> str:
@@ -486,6 +617,7 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
             tr.records[r]["chunks"].append(rec)
             if ok:
                 jobs.append((tr, r, plan.T_world_tool[s]))
+        q_before = {(tr.index, r): tr.datas[r].qpos.copy() for tr in trials for r in range(R)}
         t = time.time()
         results = executor.run([(tr, r, T) for tr, r, T in jobs])
         timers["execute"] += time.time() - t
@@ -494,11 +626,14 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
             for r in range(R):
                 rec = tr.records[r]["chunks"][-1]
                 res = done.get((tr.index, r))
+                q0 = q_before[(tr.index, r)]
                 if res is not None:
                     tr.qpos_chunks[r].append(res["qpos_wp"])
                     rec["ik_reachable_frac"] = float(np.mean(res["reachable"]))
                     rec["safety_clamped_frac"] = float(np.mean(res["clamped"]))
-                rec.update(tr.adapter.score(tr.scene, tr.mj, tr.datas[r].qpos))
+                    rec.update(tr.adapter.score(tr.scene, tr.mj, q0, res["qpos_wp"]))
+                else:  # a skipped plan: the state stays
+                    rec.update(tr.adapter.score(tr.scene, tr.mj, q0, q0[None]))
                 tr.home_arms(r)
 
 
@@ -515,6 +650,7 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
     from .sim import render
     from .sim.demonstrator import scene_key
 
+    cfg = cfg.resolved()
     adapter = task_adapter(cfg.task)
     if cfg.split not in ("train", "test"):
         raise ValueError(f"--split: expected train or test, got {cfg.split!r}")
@@ -572,17 +708,21 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
             rec = _finish_trial(tr, cfg, fp, out, policy)
             finished[tr.index] = rec
             bar.update(1)
-            bar.set_postfix(iou=f"{np.mean([finished[k]['iou'] for k in finished]):.3f}")
+            h = adapter.headline[0]
+            bar.set_postfix({h: f"{np.mean([finished[k][h] for k in finished]):.3f}"})
     bar.close()
     results = _summarise(finished, cfg, policy, backend, checkpoint, time.time() - t_start, timers, cam, fp)
     _atomic_json(out / "results.json", results)
     return results
 
 
+_META_KEYS = ("shape", "start", "target", "symmetry", "object", "n_particles", "full", "empty")
+
+
 def _finish_trial(tr: _Trial, cfg: EvalConfig, fp: str, out: Path, policy) -> dict:
     best = tr.adapter.best(tr.records)
     rec = dict(fingerprint=fp, trial=tr.index, scene_seed=tr.seed, task=cfg.task, split=cfg.split,
-               meta={k: v for k, v in tr.scene.meta.items() if k in ("shape", "start", "target", "symmetry")},
+               meta={k: v for k, v in tr.scene.meta.items() if k in _META_KEYS},
                start=tr.start_score, rollouts=tr.records, seconds=round(time.time() - tr.t0, 2), **best)
     rec = json.loads(json.dumps(rec, default=_json_default))
     base = out / "trials" / f"trial_{tr.index:05d}"
@@ -594,7 +734,7 @@ def _finish_trial(tr: _Trial, cfg: EvalConfig, fp: str, out: Path, policy) -> di
         for c, q in enumerate(tr.qpos_chunks[r]):
             arrays[f"r{r}_c{c}_qpos"] = q
     atomic_write_npz(base.with_suffix(".npz"), **arrays)
-    best_r = int(np.argmax(rec.get("rollout_iou", [0.0])))
+    best_r = int(np.argmax(rec.get("rollout_iou", rec.get("rollout_success", [0.0]))))
     if tr.index < cfg.figures:
         png = make_figure(tr, best_r, policy)
         atomic_write_bytes(out / "figures" / f"trial_{tr.index:05d}.png", png)
@@ -613,6 +753,7 @@ def _finish_trial(tr: _Trial, cfg: EvalConfig, fp: str, out: Path, policy) -> di
 def _summarise(finished, cfg, policy, backend, checkpoint, seconds, timers, cam, fp) -> dict:
     import jax
 
+    adapter = task_adapter(cfg.task)
     keys = sorted(finished)
     recs = [finished[k] for k in keys]
     flagged = []
@@ -622,14 +763,31 @@ def _summarise(finished, cfg, policy, backend, checkpoint, seconds, timers, cam,
                 flagged.append(dict(trial=rec["trial"], rollout=r, **f))
     n_plans = sum(len(ro["chunks"]) for rec in recs for ro in rec["rollouts"])
     n_skipped = sum(1 for f in flagged if f.get("skipped"))
+    pname = getattr(policy, "name", "dreamitate")
+    if adapter.kind == "push":
+        scores = dict(mIoU=float(np.mean([r["iou"] for r in recs])),
+                      mean_rot_err_deg=float(np.mean([r["rot_err_deg"] for r in recs])),
+                      start_mIoU=float(np.mean([r["start"]["iou"] for r in recs])))
+        per_trial = [dict(trial=r["trial"], shape=r["meta"].get("shape"), iou=r["iou"], rot_err_deg=r["rot_err_deg"],
+                          start_iou=r["start"]["iou"]) for r in recs]
+    else:
+        n_ok = int(sum(r["success"] > 0 for r in recs))
+        scores = dict(success_rate=n_ok / len(recs), successes=n_ok)
+        per_trial = []
+        for r in recs:
+            last = [ro["chunks"][-1] for ro in r["rollouts"]]
+            row = dict(trial=r["trial"], object=r["meta"].get("object"), success=r["success"])
+            for h in adapter.headline[1:]:
+                row[h] = float(np.mean([c[h] for c in last]))
+            per_trial.append(row)
+        for h in adapter.headline[1:]:
+            scores[f"mean_{h}"] = float(np.mean([row[h] for row in per_trial]))
+    paper = dict(adapter.paper.get(pname, {}))
+    if paper:
+        paper["note"] = f"Dreamitate, Table 2 ({pname}; real robot, {adapter.trials} test trials)"
     return dict(
-        task=cfg.task, policy=getattr(policy, "name", "dreamitate"), split=cfg.split, trials=len(recs), samples=cfg.samples, chunks=cfg.chunks,
-        seed=cfg.seed, checkpoint=checkpoint, fingerprint=fp,
-        mIoU=float(np.mean([r["iou"] for r in recs])), mean_rot_err_deg=float(np.mean([r["rot_err_deg"] for r in recs])),
-        start_mIoU=float(np.mean([r["start"]["iou"] for r in recs])),
-        paper=dict(mIoU=0.731, rot_err_deg=8.0, note="Dreamitate, Table 2 (real robot, 32 trials, best of 4)"),
-        per_trial=[dict(trial=r["trial"], shape=r["meta"].get("shape"), iou=r["iou"], rot_err_deg=r["rot_err_deg"],
-                        start_iou=r["start"]["iou"]) for r in recs],
+        task=cfg.task, policy=pname, split=cfg.split, trials=len(recs), samples=cfg.samples, chunks=cfg.chunks,
+        seed=cfg.seed, checkpoint=checkpoint, fingerprint=fp, **scores, paper=paper, per_trial=per_trial,
         plans=n_plans, flagged=flagged, flagged_plans=len(flagged), skipped_plans=n_skipped,
         seconds=dict(total_this_run=round(seconds, 1), **{k: round(v, 1) for k, v in timers.items()}),
         settings=dict(backend=backend, jax_backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
@@ -650,13 +808,13 @@ def _tool_points_world(T_world_tool, tool: str):
     return T[..., :3, :3] @ tip + T[..., :3, 3]
 
 
-def executed_tool_poses(tr: _Trial, r: int) -> np.ndarray:
-    """World tool poses ``(N, 4, 4)`` reached in the recorded states of rollout ``r`` (FK of the
-    recorded qpos with MuJoCo)."""
+def executed_tool_poses(tr: _Trial, r: int, arm: int = 0) -> np.ndarray:
+    """World poses ``(N, 4, 4)`` of arm ``arm``'s tool reached in the recorded states of rollout
+    ``r`` (FK of the recorded qpos with MuJoCo)."""
     import mujoco
 
     d = mujoco.MjData(tr.mj)
-    site = tr.mj.site(f"{tr.handles[0].prefix}tool_site").id
+    site = tr.mj.site(f"{tr.handles[arm].prefix}tool_site").id
     out = []
     for q in tr.qpos_chunks[r]:
         for qq in q[:-1]:
@@ -682,10 +840,10 @@ def make_figure(tr: _Trial, r: int, policy) -> bytes:
     scale = max(1, int(round(448 / img.shape[0])))
     big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
 
-    def draw(T, color):
+    def draw(T, color, tool):
         if len(T) == 0:
             return
-        p = _tool_points_world(T, tr.adapter.tool)
+        p = _tool_points_world(T, tool)
         uv = np.asarray(rig.project(p.astype(np.float32), 1), np.float64)
         uv = (uv + 0.5) * scale - 0.5
         pts = np.round(uv * 4).astype(np.int32)
@@ -698,11 +856,15 @@ def make_figure(tr: _Trial, r: int, policy) -> bytes:
                 cv2.circle(big, tuple(a), 3 * 4, color, -1, cv2.LINE_AA, shift=2)
 
     plans = tr.plans[r]
+    tools = tr.adapter.tools
     for p in plans:
         if p["usable"]:
-            draw(p["T_world_tool"], (60, 140, 255))
+            arms = arm_trajectories(p["T_world_tool"], len(tools))
+            for k, tool in enumerate(tools):
+                draw(arms[k], (60, 140, 255), tool)
     if tr.qpos_chunks[r]:
-        draw(executed_tool_poses(tr, r), (40, 220, 80))
+        for k, tool in enumerate(tools):
+            draw(executed_tool_poses(tr, r, k), (40, 220, 80), tool)
     panels = [big]
     if tr.videos:
         v = tr.videos[min(r, len(tr.videos) - 1)]
@@ -717,8 +879,14 @@ def make_figure(tr: _Trial, r: int, policy) -> bytes:
         panels.append(strip)
     fig = np.concatenate(panels, 1)
     rec = tr.records[r]["chunks"]
-    text = (f"trial {tr.index} ({tr.scene.meta.get('shape')}) rollout {r}: IoU "
-            + ", ".join(f"{c['iou']:.2f}" for c in rec) + f" (start {tr.start_score['iou']:.2f})")
+    if tr.adapter.kind == "push":
+        text = (f"trial {tr.index} ({tr.scene.meta.get('shape')}) rollout {r}: IoU "
+                + ", ".join(f"{c['iou']:.2f}" for c in rec) + f" (start {tr.start_score['iou']:.2f})")
+    else:
+        what = tr.scene.meta.get("object", tr.adapter.name)
+        text = (f"trial {tr.index} ({what}) rollout {r}: "
+                + ", ".join("success" if c.get("success") else "failure" for c in rec)
+                + "".join(f", {h} {rec[-1][h]:.3g}" for h in tr.adapter.headline[1:] if h in rec[-1]))
     cv2.putText(fig, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", fig[..., ::-1])
     if not ok:
@@ -753,16 +921,18 @@ def execution_frames(tr: _Trial, r: int) -> np.ndarray:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dreamitate evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="push_shape", help="task (evaluable: push_shape)")
+    p.add_argument("--task", default="push_shape", help="push_shape | rotation | scooping | sweeping")
     p.add_argument("--policy", default="dreamitate", choices=("dreamitate", "diffusion_policy"),
                    help="dreamitate (a video-model pack) or diffusion_policy (the baseline, dreamitate train-policy)")
     p.add_argument("--split", default="test", help="scene split: test (held-out objects) or train")
-    p.add_argument("--trials", type=int, default=32, help="number of scenes (paper: 32)")
+    p.add_argument("--trials", type=int, default=None, help="number of scenes (default: the paper's, 32 push-shape, 40 others)")
     p.add_argument("--checkpoint", required=True,
                    help="model folder: a model pack or diffusers SVD pipeline; for diffusion_policy, RUN/policy")
     p.add_argument("--out", required=True, help="output folder (reruns skip finished trials)")
-    p.add_argument("--samples", type=int, default=4, help="rollouts per trial, best of them scored (paper: 4)")
-    p.add_argument("--chunks", type=int, default=2, help="executed plans per rollout, re-planning in between")
+    p.add_argument("--samples", type=int, default=None,
+                   help="rollouts per trial, best of them scored (default: the paper's, 4 push-shape, 1 others)")
+    p.add_argument("--chunks", type=int, default=None,
+                   help="executed plans per rollout, re-planning in between (default: 2 push-shape, 1 others)")
     p.add_argument("--resample", type=int, default=1, help="new samples for a plan whose tracking failed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="sampler steps (default: the checkpoint's)")
@@ -803,7 +973,7 @@ def load_policy(checkpoint: str, task: str, steps=None, guidance=None, max_batch
               fps_id=int(info.get("fps_id", 6)), motion_bucket_id=int(info.get("motion_bucket_id", 200)),
               num_steps=int(steps if steps is not None else info.get("num_steps", 30)),
               guidance=float(guidance if guidance is not None else 1.0), num_frames=pcfg.num_frames, split=pcfg.split,
-              tool=adapter.tool)
+              tool=adapter.tool, **adapter.plan_limits)
     if max_batch is not None:
         kw["max_batch"] = int(max_batch)
     return DreamitatePolicy.from_parts(PolicyConfig(**kw), pcfg, params), info
@@ -826,6 +996,7 @@ def load_baseline(checkpoint: str, task: str, steps=None, max_batch=None):
     if steps is not None:
         dcfg = dc.replace(dcfg, num_inference_steps=int(steps))
     pol = DiffusionPolicy.from_parts(dcfg, params, nz, tool=adapter.tool, fps=float(info.get("fps", 6.0)),
+                                     **adapter.plan_limits,
                                      max_batch=None if max_batch is None else int(max_batch))
     return pol, info
 
@@ -854,10 +1025,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def print_results(res: dict, out) -> None:
     out = Path(out)
-    print(f"[evaluate] {res['task']} ({res['split']}), {res['trials']} trials, best of {res['samples']} rollouts, "
-          f"{res['chunks']} chunks: mIoU {res['mIoU']:.3f} (start {res['start_mIoU']:.3f}), "
-          f"rotation error {res['mean_rot_err_deg']:.1f} deg  [paper: "
-          + ("0.550 / 48.2 deg" if res.get("policy") == "diffusion_policy" else "0.731 / 8.0 deg") + "]")
+    head = f"[evaluate] {res['task']} ({res['split']}), {res['trials']} trials, best of {res['samples']} rollouts, " \
+           f"{res['chunks']} chunks: "
+    pp = res.get("paper") or {}
+    if "mIoU" in res:
+        ref = f"  [paper: {pp['mIoU']:.3f} / {pp['rot_err_deg']:.1f} deg]" if pp else ""
+        print(head + f"mIoU {res['mIoU']:.3f} (start {res['start_mIoU']:.3f}), "
+              f"rotation error {res['mean_rot_err_deg']:.1f} deg" + ref)
+    else:
+        ref = f"  [paper: {pp['successes']} / {pp['trials']} = {pp['success_rate']:.3f}]" if pp else ""
+        extra = "".join(f", {k[5:]} {v:.3g}" for k, v in res.items() if k.startswith("mean_"))
+        print(head + f"success {res['successes']} / {res['trials']} = {res['success_rate']:.3f}{extra}" + ref)
     print(f"[evaluate] plans: {res['plans']}, flagged {res['flagged_plans']} (skipped {res['skipped_plans']}); "
           f"{res['seconds']['total_this_run']:.0f} s this run")
     print(f"[evaluate] results: {out / 'results.json'}; figures: {out / 'figures'}; videos: {out / 'videos'}")

@@ -62,14 +62,6 @@ def test_target_overlay_blends_grey_inside_the_target_only():
     np.testing.assert_allclose(out[m].astype(float), np.round(0.5 * img[m] + 64.0), atol=0.5)
 
 
-def test_task_registry_errors():
-    with pytest.raises(ValueError, match="no demonstrator-trained video model"):
-        ev.task_adapter("sweeping")
-    with pytest.raises(ValueError, match="unknown task"):
-        ev.task_adapter("juggling")
-    assert ev.task_adapter("push-shape").tool == "pusher"
-
-
 def _true_traj(sc):
     T = ps.expert_trajectory(sc.meta, hz=3.0, push_speed=0.1)[:12]
     return np.concatenate([T, np.repeat(T[-1:], 12 - len(T), 0)], 0)
@@ -150,6 +142,6 @@ def test_cli_errors(tmp_path, capsys):
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "is not a folder" in err and "none" in err and len(err.strip().splitlines()) == 1
-    rc = cli.main(["evaluate", "--task", "scooping", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "o")])
+    rc = cli.main(["evaluate", "--task", "juggling", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert rc == 2 and "scooping" in err and "no demonstrator-trained video model" in err
+    assert rc == 2 and "juggling" in err and "unknown task" in err

@@ -696,8 +696,9 @@ class DiffusionPolicy:
                    **policy_overrides) -> "DiffusionPolicy":
         from .dreamitate import PolicyConfig
 
-        if dp.n_tools != 1:
-            raise ValueError(f"DiffusionPolicy: plans for one tool (the harness's tasks); this model has {dp.n_tools}")
+        if len(tool.split("+")) != dp.n_tools:
+            raise ValueError(f"DiffusionPolicy: the model predicts {dp.n_tools} tool(s), the task has "
+                             f"{len(tool.split('+'))} ({tool!r})")
         kw = dict(width=dp.width, height=dp.height, tool=tool, fps=fps, num_steps=dp.num_inference_steps,
                   split=dp.horizon + 1, num_frames=2 * dp.horizon + 1, min_valid=dp.horizon)
         kw.update({k: v for k, v in policy_overrides.items() if v is not None})
@@ -728,13 +729,16 @@ class DiffusionPolicy:
 
     def predict(self, images, keys) -> np.ndarray:
         """``images (B, 2, h, w, 3)`` uint8 at model size, ``keys (B, 2)`` -> camera-1 tool poses
-        ``(B, T, 4, 4)`` (one sample per key, in chunks of ``cfg.max_batch``)."""
+        ``(B, T, 4, 4)`` for one tool, ``(B, T, K, 4, 4)`` for K (one sample per key, in chunks of
+        ``cfg.max_batch``)."""
         out = []
+        K = self.dp.n_tools
         for s in range(0, len(images), self.cfg.max_batch):
             ims = jnp.asarray(images[s:s + self.cfg.max_batch])
             ks = jnp.asarray(keys[s:s + self.cfg.max_batch])
             a = self._sample(self.params, ims, ks)
-            out.append(np.asarray(decode_poses(self.normalizer.unnormalize(a), 1)[..., 0, :, :], np.float64))
+            T = np.asarray(decode_poses(self.normalizer.unnormalize(a), K), np.float64)
+            out.append(T[..., 0, :, :] if K == 1 else T)
         return np.concatenate(out, 0)
 
     def act_many(self, observations: Sequence, keys, samples: Optional[int] = None,
@@ -744,7 +748,7 @@ class DiffusionPolicy:
         import time
 
         from ..sim import tools
-        from .dreamitate import ActionPlan, camera_to_world, check_plan
+        from .dreamitate import ActionPlan, PlanCheck, camera_to_world, check_plan
 
         S = self.cfg.samples if samples is None else int(samples)
         keys = np.asarray(keys)
@@ -754,16 +758,25 @@ class DiffusionPolicy:
         ims = np.stack([np.stack([p[0], p[1]]) for p in prepped for _ in range(S)])
         ks = np.stack([np.asarray(jax.random.fold_in(jnp.asarray(k), s)) for k in keys for s in range(S)])
         t0 = time.time()
-        T_c1 = self.predict(ims, ks).reshape((len(observations), S, self.dp.horizon, 4, 4))
+        names = self.cfg.tools
+        tool_axis = () if len(names) == 1 else (len(names),)
+        T_c1 = self.predict(ims, ks).reshape((len(observations), S, self.dp.horizon) + tool_axis + (4, 4))
         plans = []
-        tips = tools.tool_spec(self.cfg.tool).tip_points
+
+        def check(T_w, valid):  # every tool's trajectory (T, [K,] 4, 4) must pass
+            per = T_w[:, None] if not tool_axis else T_w
+            bad = [c.reason if len(names) == 1 else f"{n}: {c.reason}"
+                   for k, n in enumerate(names)
+                   for c in [check_plan(per[:, k], valid, self.cfg, tools.tool_spec(n).tip_points)] if not c.usable]
+            return PlanCheck(not bad, "; ".join(bad))
+
         for (im1, im2, rig_m), Tc in zip(prepped, T_c1):
             T_w = np.asarray(camera_to_world(Tc, rig_m.T_world_cam1, self.cfg.T_flange_tool), np.float64)
-            valid = np.ones(Tc.shape[:2], bool)
-            checks = [check_plan(T_w[s], valid[s], self.cfg, tips) for s in range(S)]
+            valid = np.ones(Tc.shape[:-2], bool)
+            checks = [check(T_w[s], np.ones(self.dp.horizon, bool)) for s in range(S)]
             plans.append(ActionPlan(
                 video=np.zeros((S, 0, self.cfg.height, self.cfg.width, 3), np.uint8), inputs=np.stack([im1, im2]),
-                rig=rig_m, T_cam1_tool=Tc, T_world_tool=T_w, score=np.ones(Tc.shape[:2], np.float32), valid=valid,
+                rig=rig_m, T_cam1_tool=Tc, T_world_tool=T_w, score=np.ones(Tc.shape[:-2], np.float32), valid=valid,
                 usable=np.array([c.usable for c in checks]), reason=tuple(c.reason for c in checks), fps=self.cfg.fps))
         if timings is not None:
             timings["generate"] = timings.get("generate", 0.0) + (time.time() - t0)

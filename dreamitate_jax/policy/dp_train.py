@@ -75,8 +75,18 @@ def _clip_tracker(tool: str, width: int, height: int):
 
 
 def _track_clip(clip, horizon: int, tool: str, width: int, height: int):
-    """Tracked, fused camera-1 tool poses ``(horizon, 1, 4, 4)`` of a packed clip's first
-    ``horizon`` frames, or ``(None, reason)`` when fewer than half of them were tracked."""
+    """Tracked, fused camera-1 tool poses ``(horizon, K, 4, 4)`` of a packed clip's first
+    ``horizon`` frames for ``tool`` (K names joined with "+", each tracked on its own), or
+    ``(None, reason)`` when fewer than half of a tool's frames were tracked."""
+    names = tool.split("+")
+    if len(names) > 1:
+        out = []
+        for n in names:
+            T, why = _track_clip(clip, horizon, n, width, height)
+            if T is None:
+                return None, f"{n}: {why}"
+            out.append(T)
+        return np.concatenate(out, 1), ""
     from ..camera import StereoRig
     from ..data.clips import clip_intrinsics
     from .dreamitate import fill_invalid, symmetry_rotations, unpack_stereo, unwrap_symmetry
@@ -129,7 +139,7 @@ def load_dataset(root, cfg: dp.DPConfig, targets: str = "recorded", max_episodes
         else:
             overlay = False
         if info.tool_poses is not None:
-            tool = tool or info.tool_poses.names[0]
+            tool = tool or "+".join(info.tool_poses.names)
         for s in clip_starts(info):
             clip = clip_from_episode(info, None, cfg.width, cfg.height, start_s=s)
             src = f"{p.name}@{s:g}"
@@ -260,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", choices=sorted(PRESETS), default="paper",
                    help="paper: 384x224, the original's widths; small: 192x112, narrower (CPU)")
     p.add_argument("--pool", choices=("avg", "none"), default=None,
-                   help="encoder pooling (paper: avg; none for sweeping)")
+                   help="encoder pooling (default as the paper: none for sweeping, else avg)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default: --epochs x clips / batch)")
     p.add_argument("--epochs", type=float, default=200, help="the paper trains 200 epochs")
     p.add_argument("--batch", type=int, default=64)
@@ -275,11 +285,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def data_task(root) -> tuple:
+    """(task, tool names) of the first complete episode under ``root`` (None, ()) when unknown."""
+    from ..data import episode as ep
+
+    listing = ep.list_episodes(root)
+    if not listing.complete:
+        return None, ()
+    info = ep.open_episode(listing.complete[0])
+    task = info.meta.task if info.meta is not None else None
+    names = tuple(info.tool_poses.names) if info.tool_poses is not None else ()
+    return task, names
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     kw = dict(PRESETS[args.config])
-    if args.pool:
-        kw["pool"] = args.pool
+    task, names = data_task(args.data)
+    if names:  # one pose per tool and frame (bimanual rotation: two)
+        kw["n_tools"] = len(names)
+    # the paper drops the encoders' last pooling for sweeping (small particles)
+    kw["pool"] = args.pool or ("none" if task == "sweeping" else kw.get("pool", "avg"))
     cfg = dp.DPConfig(**kw)
     ds = load_dataset(args.data, cfg, args.targets, args.max_episodes, progress=not args.no_progress)
     steps = args.steps if args.steps is not None else max(1, int(round(args.epochs * len(ds) / args.batch)))

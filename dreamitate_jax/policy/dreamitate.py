@@ -47,7 +47,8 @@ from ..camera import StereoRig
 
 __all__ = ["PolicyConfig", "StereoObs", "ActionPlan", "PlanCheck", "DreamitatePolicy", "make_generate_fn",
            "make_track_fn", "default_track_config", "tool_rgb", "unwrap_symmetry", "symmetry_rotations",
-           "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation"]
+           "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation",
+           "plan_tool_trajectory", "make_tools_track_fn"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,9 @@ class PolicyConfig:
     fps_id, motion_bucket_id, num_steps, guidance, cond_aug: the sampler's conditioning;
     samples: plans per observation; max_batch: clips per generation call;
     tool: the tool's name (:mod:`dreamitate_jax.sim.tools`; its mesh, colour and tip points);
+    several tools (bimanual rotation) joined with "+" in the scene's arm order
+    ("gripper_left+gripper_right"): each is tracked in the video on its own (its own mesh and
+    colour), and a plan is usable only if every tool's trajectory is;
     T_flange_tool: (4, 4) tool frame in the robot flange frame (identity for our tools);
     min_valid: tracked frames (of ``split - 1``) a plan needs; max_step_m / max_step_deg:
     largest plausible motion between consecutive frames (the push-shape demonstrator's re-grip
@@ -93,6 +97,11 @@ class PolicyConfig:
     def n_steps_per_view(self) -> int:
         return self.split - 1
 
+    @property
+    def tools(self) -> tuple:
+        """The tools' names, one per arm."""
+        return tuple(self.tool.split("+"))
+
     def __post_init__(self):
         if not 0 < self.split < self.num_frames or self.num_frames - self.split != self.split - 1:
             raise ValueError(f"PolicyConfig: split {self.split} must give equal views: num_frames = 2 * split - 1 "
@@ -103,6 +112,12 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig: min_valid {self.min_valid} must be in [1, {self.split - 1}]")
         if np.asarray(self.T_flange_tool).shape != (4, 4):
             raise ValueError("PolicyConfig: T_flange_tool must be 4x4")
+        from ..sim.tools import TOOLS
+
+        bad = [t for t in self.tools if t not in TOOLS]
+        if bad:
+            raise ValueError(f"PolicyConfig: unknown tool(s) {bad} in {self.tool!r}; expected names of {sorted(TOOLS)} "
+                             f"joined with '+'")
 
 
 class StereoObs(NamedTuple):
@@ -120,7 +135,9 @@ class PlanCheck(NamedTuple):
 
 
 class ActionPlan(NamedTuple):
-    """``S`` plans for one observation (``T = split - 1`` time steps at ``fps``).
+    """``S`` plans for one observation (``T = split - 1`` time steps at ``fps``). With K > 1
+    tools (``PolicyConfig.tools``) the pose arrays carry a tool axis after time: ``(S, T, K, 4, 4)``,
+    and ``score`` / ``valid`` are ``(S, T, K)``.
 
     video (S, num_frames, h, w, 3) uint8: the generated packed stereo videos;
     inputs (2, h, w, 3) uint8: the two conditioning images (model resolution);
@@ -296,6 +313,22 @@ def check_plan(T_world_tool, valid, cfg: PolicyConfig, tip_points=None) -> PlanC
     return PlanCheck(True, "")
 
 
+def plan_tool_trajectory(res, rig_m: StereoRig, cfg: PolicyConfig, tool: str):
+    """One tool's tracking result (``TrackResult`` of ``split - 1`` frames) -> (T_cam1_tool
+    (T, 4, 4), executable T_world_tool (T, 4, 4), score (T,), valid (T,), PlanCheck): to the
+    world (:func:`camera_to_world`), made continuous across the tool's symmetry, checked
+    (:func:`check_plan` with the tool's tip points) and, when usable, gaps filled (:func:`fill_invalid`)."""
+    from ..sim import tools
+
+    T_c1 = np.asarray(res.T_cam1_tool, np.float64)
+    valid = np.asarray(res.valid, bool)
+    T_w = np.asarray(camera_to_world(T_c1, rig_m.T_world_cam1, cfg.T_flange_tool), np.float64)
+    T_w = unwrap_symmetry(T_w, valid, symmetry_rotations(tool))
+    chk = check_plan(T_w, valid, cfg, tools.tool_spec(tool).tip_points)
+    T_exec = fill_invalid(T_w, valid, cfg.approach_lift_m) if chk.usable else T_w
+    return T_c1, T_exec, np.asarray(res.score, np.float32), valid, chk
+
+
 # ----------------------------------------------------------------------------- injectable stages
 
 
@@ -356,6 +389,24 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     return TrackConfig()
 
 
+def make_tools_track_fn(tool: str, size, config=None) -> Callable:
+    """The tracker of :meth:`DreamitatePolicy.from_parts` for ``tool`` (one name, or several
+    joined with "+"): each tool's CAD mesh and colour; for several tools ``track_fn`` returns
+    one ``TrackResult`` per tool, each tracked on its own in the same frames."""
+    from ..sim import tools
+    from ..tracking.mesh import load_mesh
+
+    names = tool.split("+")
+    fns = [make_track_fn(load_mesh(tools.tool_mesh_path(n), "m"), tool_rgb(n), config, size=size, tool=n) for n in names]
+    if len(fns) == 1:
+        return fns[0]
+
+    def track_fn(frames1, frames2, rig, background1, background2):
+        return tuple(f(frames1, frames2, rig, background1, background2) for f in fns)
+
+    return track_fn
+
+
 def make_track_fn(mesh, tool_rgb=None, config=None, size=None, tool: Optional[str] = None) -> Callable:
     """``track_fn(frames1 (T, h, w, 3), frames2, rig, background1, background2) -> TrackResult``
     (:func:`dreamitate_jax.tracking.track.track_stereo_video` with the meshes prepared once).
@@ -405,16 +456,19 @@ class DreamitatePolicy:
 
     @classmethod
     def from_parts(cls, cfg: PolicyConfig, pipeline_cfg, params, mesh=None, track_config=None) -> "DreamitatePolicy":
-        """Policy from a pipeline config + params and the tool's mesh (default: the tool's CAD mesh)."""
-        from ..sim import tools
-        from ..tracking.mesh import load_mesh
-
+        """Policy from a pipeline config + params and the tool's mesh (default: the tool's CAD
+        mesh; each tool's own for several tools, where ``mesh`` must be None)."""
         if pipeline_cfg.num_frames != cfg.num_frames or pipeline_cfg.split != cfg.split:
             raise ValueError(f"PolicyConfig packing {cfg.num_frames}/{cfg.split} differs from the model's "
                              f"{pipeline_cfg.num_frames}/{pipeline_cfg.split}")
-        mesh = load_mesh(tools.tool_mesh_path(cfg.tool), "m") if mesh is None else mesh
-        return cls(cfg, make_generate_fn(pipeline_cfg, params, cfg),
-                   make_track_fn(mesh, tool_rgb(cfg.tool), track_config, size=(cfg.width, cfg.height), tool=cfg.tool))
+        size = (cfg.width, cfg.height)
+        if mesh is None:
+            track = make_tools_track_fn(cfg.tool, size, track_config)
+        elif len(cfg.tools) == 1:
+            track = make_track_fn(mesh, tool_rgb(cfg.tool), track_config, size=size, tool=cfg.tool)
+        else:
+            raise ValueError(f"DreamitatePolicy.from_parts: one mesh given for the {len(cfg.tools)} tools {cfg.tools}")
+        return cls(cfg, make_generate_fn(pipeline_cfg, params, cfg), track)
 
     # ---- stages one by one
 
@@ -437,18 +491,20 @@ class DreamitatePolicy:
         return np.concatenate(out, 0)
 
     def plan_from_video(self, video, image1, image2, rig_m: StereoRig):
-        """One packed video ``(T, h, w, 3)`` -> (T_cam1_tool, T_world_tool, score, valid, PlanCheck)."""
-        from ..sim import tools
-
+        """One packed video ``(T, h, w, 3)`` -> (T_cam1_tool, T_world_tool, score, valid, PlanCheck)
+        (with several tools: a tool axis after time, see :class:`ActionPlan`)."""
         f1, f2 = unpack_stereo(video, self.cfg.split)
         res = self.track_fn(f1, f2, rig_m, image1, image2)
-        T_c1 = np.asarray(res.T_cam1_tool, np.float64)
-        valid = np.asarray(res.valid, bool)
-        T_w = np.asarray(camera_to_world(T_c1, rig_m.T_world_cam1, self.cfg.T_flange_tool), np.float64)
-        T_w = unwrap_symmetry(T_w, valid, symmetry_rotations(self.cfg.tool))
-        chk = check_plan(T_w, valid, self.cfg, tools.tool_spec(self.cfg.tool).tip_points)
-        T_exec = fill_invalid(T_w, valid, self.cfg.approach_lift_m) if chk.usable else T_w
-        return T_c1, T_exec, np.asarray(res.score, np.float32), valid, chk
+        names = self.cfg.tools
+        results = (res,) if hasattr(res, "T_cam1_tool") else tuple(res)  # one TrackResult, or one per tool
+        if len(results) != len(names):
+            raise ValueError(f"track_fn: {len(results)} tracking results for the {len(names)} tools {names}")
+        outs = [plan_tool_trajectory(r, rig_m, self.cfg, name) for r, name in zip(results, names)]
+        if len(outs) == 1:
+            return outs[0]
+        bad = [f"{name}: {o[4].reason}" for name, o in zip(names, outs) if not o[4].usable]
+        chk = PlanCheck(not bad, "; ".join(bad))
+        return tuple(np.stack([o[i] for o in outs], 1) for i in range(4)) + (chk,)
 
     # ---- the whole loop
 

@@ -801,8 +801,8 @@ PUSH_SUCCESS_ROT_DEG = 10.0
 
 # ---------------------------------------------------------------- sweeping
 
-_BRUSH_HALF_T = 0.02  # brush collision half-thickness along the sweep (tool y)
-_BRUSH_HALF_L = 0.06  # half-length across the sweep (tool x)
+_BRUSH_HALF_T = 0.02  # brush collision half-thickness along the sweep (tool y; sweeping.BRUSH_HALF_T)
+_BRUSH_HALF_L = 0.06  # half-length across the sweep (tool x; sweeping.BRUSH_HALF_L)
 _SWEEP_Z = 0.175 + 0.002
 _DISTRACTOR_R = 0.045  # bound on a distractor's footprint radius
 
@@ -863,7 +863,9 @@ class _SweepDemo:
     def particles(self, d):
         return np.array([d.qpos[a:a + 2] for a in self.qadr[: self.n]])
 
-    def _routes(self, parts, target, obstacles):
+    def _routes(self, parts, target, obstacles, radii=None):
+        from dreamitate_jax.sim.tasks import sweeping as sw
+
         out = []
         for i, p in enumerate(parts):
             d = target - p
@@ -883,6 +885,11 @@ class _SweepDemo:
                 inb = np.all(np.abs(pts) < [0.3, 0.2])
                 if cl_part < 0.004 or not inb:
                     continue
+                # a route on which the brush head would run into a distractor is not taken: the
+                # person's brush is stopped by it, as the robot's is (the mocap brush of this world
+                # passes through the static distractors unnoticed: a demonstration no robot repeats)
+                if radii is not None and sw.brush_hits(pts, obstacles, radii):
+                    continue
                 cost = s[-1] + 0.03 * max(0.0, -cl_brush) + (0.0 if W is None else 0.03)
                 out.append((cost, i, side, pts, s))
         return out
@@ -895,7 +902,8 @@ class _SweepDemo:
         parts = self.particles(d)
         target = np.asarray(self.meta["target"], float)
         obstacles = np.asarray(self.meta["distractors"], float).reshape(-1, 2)
-        routes = self._routes(parts, target, obstacles)
+        radii = self.meta.get("distractor_r")
+        routes = self._routes(parts, target, obstacles, None if radii is None else np.asarray(radii, float))
         left = self.t_end - t - 0.16 - 0.14
         routes = [r for r in routes if r[4][-1] / _sweep_v_curve(r[3], r[4]) <= left]
         if not routes:

@@ -46,7 +46,7 @@ from dreamitate_jax.sim import ik as ik_mod
 from dreamitate_jax.sim import scenes, tools
 
 __all__ = ["ExecConfig", "ExecResult", "ArmHandle", "arm_handles", "make_executor", "initial_data",
-           "put_scene", "jit_mjx", "mjx_compiler_options", "execute_c", "contact_probe", "contact_c", "servo_gains", "servo_targets", "knot_velocities"]
+           "put_scene", "jit_mjx", "mjx_compiler_options", "execute_c", "contact_probe", "contact_c", "touching_c", "servo_gains", "servo_targets", "knot_velocities"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +55,6 @@ class ExecConfig:
     settle_s: float = 0.3  # extra time holding the last waypoint
     approach_s: float = 1.0  # time for the move from the current posture to waypoint 0
     ik: ik_mod.IKConfig = ik_mod.IKConfig(restarts=4)
-    record_every: int = 0  # >0: record qpos every that many physics steps (else per waypoint)
     interp: str = "cubic"  # servo targets between waypoints: "cubic" (C1 Hermite spline) or "linear"
     velocity_ff: bool = True  # velocity feed-forward through the position servos (see the module doc)
 
@@ -293,6 +292,18 @@ def contact_c(m: mujoco.MjModel, d: mujoco.MjData, geoms_a, geoms_b, tol: float 
         g0, g1 = int(c.geom[0]), int(c.geom[1])
         if ((g0 in a and g1 in b) or (g0 in b and g1 in a)) and c.dist <= tol:
             return True
+    return False
+
+
+def touching_c(m: mujoco.MjModel, d: mujoco.MjData, geoms_a, geoms_b, tol: float = 1e-3) -> bool:
+    """Some geom of ``geoms_a`` within ``tol`` (m) of one of ``geoms_b`` in ``d``'s current
+    kinematics (``mj_geomDistance``: exact, whatever the geoms' contact margins -- with margin
+    0 MuJoCo lists no contact for two geoms 0.05 mm apart; after ``mj_step`` run ``mj_forward``
+    (or ``mj_kinematics``) first, the step leaves the kinematics of the state before it)."""
+    for a in geoms_a:
+        for b in geoms_b:
+            if mujoco.mj_geomDistance(m, d, int(a), int(b), 2 * tol + 0.01, None) <= tol:
+                return True
     return False
 
 

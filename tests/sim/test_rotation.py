@@ -33,6 +33,21 @@ def test_metric():
     assert not bool(r["success"])
     r = ro.metric(jnp.radians(jnp.array([170.0, -175.0, -160.0])), jnp.array([True, True]), jnp.array([True, True]))
     assert abs(float(r["turn_deg"]) - 30.0) < 1e-4  # across the +-180 deg wrap
+    # letting go in the last moving segment (the pads open while the object still turns a
+    # little): kept; losing the contact before it: not
+    yaw2 = jnp.radians(jnp.array([0.0, 0.0, 10.0, 20.0, 30.0, 31.0, 31.0]))
+    held = jnp.array([True, True, True, True, False, False])
+    assert bool(ro.metric(yaw2, held, held)["success"])
+    assert not bool(ro.metric(yaw2, held.at[3].set(False), held)["kept_contact"])
+    assert not bool(ro.metric(yaw2, held, held.at[2].set(False))["kept_contact"])
+    # one moving segment: the object must be held at its start
+    yaw1 = jnp.radians(jnp.array([0.0, 0.0, 30.0, 30.0]))
+    assert bool(ro.metric(yaw1, jnp.array([True, False, False]), jnp.array([True, False, False]))["success"])
+    assert not bool(ro.metric(yaw1, jnp.array([False, True, True]), jnp.array([True, True, True]))["kept_contact"])
+    # batched: the same answers row by row
+    Y = jnp.stack([yaw2, yaw2])
+    L = jnp.stack([held, held.at[3].set(False)])
+    np.testing.assert_array_equal(np.asarray(ro.metric(Y, L, jnp.stack([held, held]))["kept_contact"]), [True, False])
 
 
 def test_expert_turns_and_perturbed_experts_fail():

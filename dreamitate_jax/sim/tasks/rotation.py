@@ -97,12 +97,21 @@ def metric(yaw_wp, contact_left, contact_right, still_deg: float = 0.5):
     """dict(success, turn_deg, kept_contact).
 
     yaw_wp (..., T + 1): object yaw at the start and after each waypoint segment;
-    contact_left / contact_right (..., T): tool-object contact after each segment.  Contact is
-    "kept throughout" when every segment in which the object turned by more than ``still_deg``
-    ends with both tools touching it."""
+    contact_left / contact_right (..., T): tool-object contact after each segment.  The
+    rotation spans the segments in which the object turns by more than ``still_deg``, first
+    ``a`` to last ``b``; contact is "kept throughout" when both tools touch the object at every
+    state inside that span -- the ends of segments ``a .. b - 1`` (a single moving segment:
+    its start). The end of the last moving segment is not required: letting go is part of the
+    task, and at a coarse sampling rate (the clip's 5-6 fps) the segment in which the pads
+    open also holds the object's last degree of turn."""
     dy = jnp.diff(jnp.unwrap(yaw_wp, axis=-1), axis=-1)
     moving = jnp.abs(jnp.degrees(dy)) > still_deg
-    kept = jnp.all(~moving | (contact_left & contact_right), axis=-1)
+    n = moving.shape[-1]
+    t = jnp.arange(n)
+    a = jnp.argmax(moving, axis=-1)[..., None]
+    b = (n - 1 - jnp.argmax(moving[..., ::-1], axis=-1))[..., None]
+    required = jnp.any(moving, -1, keepdims=True) & (((t >= a) & (t < b)) | ((a == b) & (t == a - 1)))
+    kept = jnp.all(~required | (contact_left & contact_right), axis=-1)
     turn = jnp.degrees(jnp.sum(dy, -1))
     return dict(success=kept & (turn >= MIN_TURN_DEG), turn_deg=turn, kept_contact=kept)
 

@@ -12,6 +12,7 @@ centre), never a contact.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import jax.numpy as jnp
@@ -23,7 +24,8 @@ from dreamitate_jax.sim.tasks.push_shape import TOOL_DOWN, UR5E_BASE
 
 __all__ = ["PARTICLE_R", "MAX_PARTICLES", "SUCCESS_RADIUS", "TRAIN_COLOURS", "TEST_COLOURS",
            "TRAIN_DISTRACTORS", "TEST_DISTRACTORS", "make_scene", "particle_positions", "metric",
-           "expert_trajectory", "PARK"]
+           "expert_trajectory", "PARK", "BRUSH_HALF_T", "BRUSH_HALF_L", "BRUSH_BACK", "distractor_radius",
+           "brush_hits", "clear_route_exists"]
 
 PARTICLE_R = 0.008
 MAX_PARTICLES = 4
@@ -64,6 +66,47 @@ def _distractor_xml(i, kind, size, x, y, yaw, rgba):
             f'<geom name="distractor{i}" {g} rgba="{col}"/></body>')
 
 
+BRUSH_HALF_T = 0.02  # brush collision half-thickness along the sweep (tool y)
+BRUSH_HALF_L = 0.06  # brush half-length across the sweep (tool x)
+BRUSH_BACK = PARTICLE_R + BRUSH_HALF_T + 0.004  # brush head centre behind the bean it pushes
+
+
+def distractor_radius(kind: str, size) -> float:
+    """Footprint radius (m) of a distractor (its bounding circle in the table plane)."""
+    return float(np.hypot(size[0], size[1])) if kind == "box" else float(size[0])
+
+
+def brush_hits(pts, obstacles, radii, margin: float = 0.008) -> bool:
+    """Does the brush head, carried square behind a bean along the route ``pts (N, 2)`` (its
+    long side across the route, ``BRUSH_BACK`` behind), come within ``margin`` of a distractor
+    (centres ``(D, 2)``, footprint radii ``(D,)``)? The distractors stand taller than the head."""
+    obstacles = np.asarray(obstacles, float).reshape(-1, 2)
+    if len(obstacles) == 0:
+        return False
+    pts = np.asarray(pts, float)
+    u = np.gradient(pts, axis=0)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
+    perp = np.stack([-u[:, 1], u[:, 0]], 1)
+    c = pts - u * BRUSH_BACK
+    rel = obstacles[None] - c[:, None]  # (N, D, 2)
+    along = np.clip(np.einsum("ndk,nk->nd", rel, perp), -BRUSH_HALF_L, BRUSH_HALF_L)
+    d = np.linalg.norm(rel - along[..., None] * perp[:, None], axis=-1)  # to the head's long axis
+    return bool(np.any(d < np.asarray(radii, float)[None] + BRUSH_HALF_T + margin))
+
+
+def clear_route_exists(parts, target, obstacles, radii) -> bool:
+    """Some bean of ``parts (P, 2)`` can be swept straight to ``target`` (stopping 12 mm short,
+    as the demonstrator does) without the brush touching a distractor (:func:`brush_hits`)."""
+    target = np.asarray(target, float)
+    for p in np.asarray(parts, float):
+        d = target - p
+        G = target - d / max(np.linalg.norm(d), 1e-9) * 0.012
+        pts = p + np.linspace(0, 1, 100)[:, None] * (G - p)
+        if not brush_hits(pts, obstacles, radii):
+            return True
+    return False
+
+
 def _sample_points(rng, n, lo, hi, min_dist, existing=()):
     pts = list(existing)
     out = []
@@ -95,6 +138,27 @@ def make_scene(key, split: str = "train", rig: StereoRig | None = None) -> scene
     parts = [p if np.linalg.norm(p - target) > 0.08 else target + (p - target) / max(np.linalg.norm(p - target), 1e-6) * 0.09
              for p in parts]
     dpos = _sample_points(rng, 5, lo * 1.2, hi * 1.2, 0.09, existing=[target] + parts)
+    # the distractors' kinds are drawn below from the main stream; their footprints are needed
+    # now: peek at those draws on a copy of the stream (the main stream stays as it was)
+    peek = copy.deepcopy(rng)
+    for _ in range(MAX_PARTICLES):  # the particles' colours come first
+        peek.integers(len(colours))
+    kinds = []
+    for _ in range(5):
+        kinds.append(dset[int(peek.integers(len(dset)))])
+        peek.uniform(0.2, 0.95, 3), peek.uniform(-math.pi, math.pi)
+    radii = np.array([distractor_radius(*k) for k in kinds])
+    if not clear_route_exists(parts, target, dpos, radii):
+        # as a person sets up a sweep that can be done: the distractors are placed again (from a
+        # stream of their own, so the rest of the scene is unchanged) until some bean has a
+        # straight route to the star on which the brush touches no distractor
+        rng_d = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+        for _ in range(200):
+            dpos = _sample_points(rng_d, 5, lo * 1.2, hi * 1.2, 0.09, existing=[target] + parts)
+            if clear_route_exists(parts, target, dpos, radii):
+                break
+        else:
+            raise RuntimeError("sweeping scene: no placement of the distractors leaves a clear sweep")
     rows = [_star_xml(target[0], target[1], (0.95, 0.95, 0.3, 1.0))]
     for i in range(MAX_PARTICLES):
         p = parts[i] if i < n else PARK + np.array([0.05 * i, 0.0])
@@ -105,12 +169,14 @@ def make_scene(key, split: str = "train", rig: StereoRig | None = None) -> scene
                     f'condim="6"/></body>')
     for i, p in enumerate(dpos):
         kind, size = dset[int(rng.integers(len(dset)))]
+        assert (kind, size) == kinds[i]
         rgba = tuple(rng.uniform(0.2, 0.95, 3)) + (1.0,)
         rows.append(_distractor_xml(i, kind, size, p[0], p[1], rng.uniform(-math.pi, math.pi), rgba))
     mount = scenes.ArmMount("ur5e", "brush", "", UR5E_BASE)
     rig = StereoRig.paper_default() if rig is None else rig
     xml = scenes.build_scene_xml("sweeping", [mount], "\n".join(rows), rig, light_xml=scenes.random_light(rng))
-    meta = dict(n_particles=n, particles=np.array(parts), target=np.asarray(target), distractors=np.array(dpos))
+    meta = dict(n_particles=n, particles=np.array(parts), target=np.asarray(target), distractors=np.array(dpos),
+                distractor_r=radii)  # distractors: (5, 2) centres; distractor_r: footprint radii (m)
     return scenes.Scene(xml, "sweeping", split, (mount,), meta, rig)
 
 
