@@ -21,7 +21,8 @@ observations, each as a batch of ``samples`` plans:
 6. **symmetry** -- a tracked tool that is symmetric (the pusher: 180 deg about its axis) may
    flip between its equivalent poses from frame to frame; the trajectory is made continuous
    (:func:`unwrap_symmetry`);
-7. **check** -- a plan is ``usable`` only if enough frames were tracked, every pose is finite,
+7. **check** -- single-frame outliers (a frame far from both its neighbours, which agree) are
+   dropped from the valid frames (:func:`reject_outliers`); a plan is ``usable`` only if enough frames were tracked, every pose is finite,
    consecutive poses do not jump implausibly, and no tool point goes below the table
    (:func:`check_plan`); the reason is recorded otherwise. Invalid frames of a usable plan are
    filled from their valid neighbours, untracked first frames as a descent from above onto the
@@ -48,7 +49,7 @@ from ..camera import StereoRig
 __all__ = ["PolicyConfig", "StereoObs", "ActionPlan", "PlanCheck", "DreamitatePolicy", "make_generate_fn",
            "make_track_fn", "default_track_config", "tool_rgb", "unwrap_symmetry", "symmetry_rotations",
            "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation",
-           "plan_tool_trajectory", "make_tools_track_fn"]
+           "plan_tool_trajectory", "make_tools_track_fn", "reject_outliers"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,6 +279,40 @@ def unwrap_symmetry(T_world_tool, valid, symmetries):
     return T
 
 
+def _step_ok(Ta, Tb, gap, cfg: PolicyConfig) -> bool:
+    """Is the motion from pose ``Ta`` to ``Tb`` over ``gap`` frames within the plan limits?"""
+    dp = np.linalg.norm(Tb[:3, 3] - Ta[:3, 3]) / gap
+    c = (np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1) / 2
+    return bool(dp <= cfg.max_step_m and np.degrees(np.arccos(np.clip(c, -1, 1))) / gap <= cfg.max_step_deg)
+
+
+def reject_outliers(T_world_tool, valid, cfg: PolicyConfig) -> np.ndarray:
+    """``valid (T,)`` with single-frame outliers removed: a valid frame that moves implausibly
+    (beyond ``cfg.max_step_m`` / ``cfg.max_step_deg`` per frame) from *both* its nearest valid
+    neighbours while they agree with each other (an end frame: from the next one, while the next
+    two agree). At the small models' resolution the tracker sometimes returns, for one frame, an
+    asymmetric tool turned ~180 deg about its axis (the scooper and the grippers at 192x112,
+    ``experiments/oracle_tasks.py``); such a frame is then filled from its neighbours like an
+    untracked one (:func:`fill_invalid`) instead of flagging the whole plan. Runs of wrong frames
+    are not outliers and still fail :func:`check_plan`."""
+    T = np.asarray(T_world_tool, np.float64)
+    v = np.asarray(valid, bool).copy()
+    idx = [int(i) for i in np.nonzero(v)[0] if np.all(np.isfinite(T[i]))]
+    out = []
+    for j, i in enumerate(idx):
+        if 0 < j < len(idx) - 1:
+            a, b = idx[j - 1], idx[j + 1]
+            if not _step_ok(T[a], T[i], i - a, cfg) and not _step_ok(T[i], T[b], b - i, cfg) \
+                    and _step_ok(T[a], T[b], b - a, cfg):
+                out.append(i)
+        elif len(idx) >= 3:
+            n1, n2 = (idx[1], idx[2]) if j == 0 else (idx[-2], idx[-3])
+            if not _step_ok(T[i], T[n1], abs(n1 - i), cfg) and _step_ok(T[n1], T[n2], abs(n2 - n1), cfg):
+                out.append(i)
+    v[out] = False
+    return v
+
+
 def check_plan(T_world_tool, valid, cfg: PolicyConfig, tip_points=None) -> PlanCheck:
     """Is one tracked trajectory ``(T, 4, 4)`` (world) with ``valid (T,)`` safe to execute?
 
@@ -324,6 +359,7 @@ def plan_tool_trajectory(res, rig_m: StereoRig, cfg: PolicyConfig, tool: str):
     valid = np.asarray(res.valid, bool)
     T_w = np.asarray(camera_to_world(T_c1, rig_m.T_world_cam1, cfg.T_flange_tool), np.float64)
     T_w = unwrap_symmetry(T_w, valid, symmetry_rotations(tool))
+    valid = reject_outliers(T_w, valid, cfg)
     chk = check_plan(T_w, valid, cfg, tools.tool_spec(tool).tip_points)
     T_exec = fill_invalid(T_w, valid, cfg.approach_lift_m) if chk.usable else T_w
     return T_c1, T_exec, np.asarray(res.score, np.float32), valid, chk

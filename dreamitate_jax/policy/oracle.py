@@ -18,10 +18,13 @@ __all__ = ["demonstration_clip", "oracle_generate_fn"]
 
 def demonstration_clip(scene_seed: int, width: int, height: int, split: str = "test", task: str = "push_shape",
                        hand: bool = False):
-    """The demonstrator on the scene of ``scene_seed`` / ``split``, rendered by MuJoCo at 6 fps at
-    ``width x height`` and packed (frame 0 = camera-1 empty scene, 12 camera-1 frames, 12 camera-2
-    frames; the 12th repeats the 11th, as the clip pipeline pads a 12-frame recording).
-    Returns ``(video (25, H, W, 3) uint8, T_world_tool (12, 4, 4), DemoResult)``."""
+    """The demonstrator on the scene of ``scene_seed`` / ``split``, rendered by MuJoCo at the
+    task's clip rate (6 fps push-shape / rotation, 5 fps scooping / sweeping) at ``width x
+    height`` and packed (frame 0 = camera-1 empty scene, 12 camera-1 frames, 12 camera-2 frames;
+    a 12-frame recording -- 2 s at 6 fps -- repeats its last frame, as the clip pipeline pads it).
+    Returns ``(video (25, H, W, 3) uint8, T_world_tool (12, 4, 4) -- (12, K, 4, 4) for K tools --,
+    DemoResult)``."""
+    from ..data.clips import N_VIEW_FRAMES, task_spec
     from ..sim import demonstrator as dm
     from ..sim import render
 
@@ -35,17 +38,19 @@ def demonstration_clip(scene_seed: int, width: int, height: int, split: str = "t
         v1.append(state["r"].render(d, "cam1", depth=False, seg=False)["rgb"])
         v2.append(state["r"].render(d, "cam2", depth=False, seg=False)["rgb"])
 
+    fps = float(task_spec(task).fps)
     try:
-        res = dm.run_demonstration(task, scene_seed, split, rig=rig, cfg=dm.DemoConfig(fps=6.0, hand=hand),
+        res = dm.run_demonstration(task, scene_seed, split, rig=rig, cfg=dm.DemoConfig(fps=fps, hand=hand),
                                    on_frame=on_frame, model_hook=hook)
     finally:
         if "r" in state:
             state["r"].close()
-    if res.n_frames != 12:
-        raise ValueError(f"demonstration_clip: expected a 12-frame (2 s at 6 fps) demonstration, got {res.n_frames}")
-    pad = lambda v: v[1:] + v[-1:]
+    n = N_VIEW_FRAMES
+    if res.n_frames < n:
+        raise ValueError(f"demonstration_clip: expected at least {n} frames at {fps:g} fps, got {res.n_frames}")
+    pad = lambda v: (v[1:] + v[-1:])[:n]
     video = np.stack([v1[0]] + pad(v1) + pad(v2))
-    T = np.concatenate([res.T_world_tool[1:], res.T_world_tool[-1:]], 0)
+    T = np.concatenate([res.T_world_tool[1:], res.T_world_tool[-1:]], 0)[:n]
     return video, T, res
 
 

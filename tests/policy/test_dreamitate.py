@@ -99,6 +99,33 @@ def test_check_plan_flags():
     assert not chk.usable and "below the table" in chk.reason and "-40 mm" in chk.reason
 
 
+def test_reject_outliers_drops_single_frames_not_runs():
+    cfg = dp.PolicyConfig()
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about the tool axis
+    T = _line()
+    ok = np.ones(12, bool)
+    assert dp.reject_outliers(T, ok, cfg).all()
+    one = T.copy()
+    one[5] = one[5] @ flip
+    v = dp.reject_outliers(one, ok, cfg)
+    assert v.tolist() == [i != 5 for i in range(12)]
+    assert not dp.check_plan(one, ok, cfg).usable and dp.check_plan(one, v, cfg).usable
+    np.testing.assert_allclose(dp.fill_invalid(one, v)[5, :3, 3], T[5, :3, 3], atol=1e-12)  # filled between 4 and 6
+    ends = T.copy()
+    ends[0] = ends[0] @ flip
+    ends[11, 1, 3] += 0.3  # 30 cm off, in the last frame
+    assert dp.reject_outliers(ends, ok, cfg).tolist() == [False] + [True] * 10 + [False]
+    run = T.copy()
+    run[8:] = run[8:] @ flip  # the last four frames turned: a run, not an outlier
+    assert dp.reject_outliers(run, ok, cfg).all() and not dp.check_plan(run, ok, cfg).usable
+    gap = ok.copy()
+    gap[4] = False  # neighbours are the nearest *valid* frames, the limits per frame of the gap
+    far = T.copy()
+    far[5, 1, 3] += 0.3  # 150 mm/frame from frame 3, 300 from frame 6
+    assert dp.reject_outliers(far, gap, cfg).tolist() == [i not in (4, 5) for i in range(12)]
+    assert dp.reject_outliers(one, gap, cfg).tolist() == gap.tolist()  # 180 deg over 2 frames: 90 deg/frame, plausible
+
+
 def test_fill_invalid_interpolates():
     T = _line()
     valid = np.ones(12, bool)
