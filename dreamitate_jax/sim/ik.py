@@ -52,6 +52,10 @@ class IKConfig:
     pos_tol: float = 1e-3  # m
     rot_tol: float = float(np.radians(0.5))  # rad
     z_min: float | None = 0.005  # lowest allowed tool-point height (table z = 0); None = off
+    # trajectories: a joint moving more than this (rad) between two waypoints (~10 rad/s at
+    # 5-6 fps, beyond the arms' ~3 rad/s joint speeds) marks a change of IK branch; the
+    # trajectory is then solved again from each restart's branch at the first waypoint
+    max_joint_step: float = 2.0
 
 
 class IKResult(NamedTuple):
@@ -277,6 +281,12 @@ def solve_ik_trajectory(kin: ArmKinematics, T_traj, q_init=None, cfg: IKConfig =
     """IK along a trajectory ``(T, 4, 4)``, each waypoint warm-started from the previous solution.
 
     The first waypoint uses ``cfg.restarts`` seeds, later ones only the warm start plus two seeds.
+    Where the warm start fails (a joint at its limit) a seed of another IK branch takes over and
+    some joint swings by several radians between two waypoints -- more than the arm can move
+    in a waypoint interval. When the largest joint step along the trajectory exceeds
+    ``cfg.max_joint_step``, the trajectory is also solved from each seed's branch at the first
+    waypoint, and of those reaching every waypoint the one with the smallest largest step is
+    taken (the scooping demonstrations' pours: 4.8 rad -> see experiments/RESULTS.md).
     Returns an :class:`IKResult` with leading dim T.
     """
     q0 = kin.home if q_init is None else jnp.asarray(q_init, jnp.float32)
@@ -287,8 +297,30 @@ def solve_ik_trajectory(kin: ArmKinematics, T_traj, q_init=None, cfg: IKConfig =
         r = solve_ik(kin, T, q, cfg_rest)
         return r.q, r
 
-    _, rest = jax.lax.scan(step, first.q, T_traj[1:])
-    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), first, rest)
+    def along(first_r):
+        _, rest = jax.lax.scan(step, first_r.q, T_traj[1:])
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), first_r, rest)
+
+    def largest_step(r):
+        return jnp.max(jnp.abs(jnp.diff(r.q, axis=0))) if T_traj.shape[0] > 1 else jnp.zeros(())
+
+    default = along(first)
+    if cfg.restarts == 0 or T_traj.shape[0] < 2:
+        return default
+    seeds = jnp.concatenate([q0[None], _restart_seeds(kin, cfg.restarts)], 0)
+    cfg_one = dataclasses.replace(cfg, restarts=0)
+
+    def others(_):
+        firsts = jax.vmap(lambda sd: solve_ik(kin, T_traj[0], sd, cfg_one))(seeds)
+        alts = jax.vmap(along)(firsts)
+        cand = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), default, alts)
+        ok = jnp.all(cand.reachable, -1)
+        steps = jax.vmap(largest_step)(cand)
+        i = jnp.argmin(jnp.where(ok, steps, jnp.inf) + jnp.arange(steps.shape[0]) * 1e-6)
+        i = jnp.where(jnp.any(ok), i, 0)
+        return jax.tree_util.tree_map(lambda a: a[i], cand)
+
+    return jax.lax.cond(largest_step(default) > cfg.max_joint_step, others, lambda _: default, None)
 
 
 solve_ik_jit = jax.jit(solve_ik, static_argnames=("cfg",))

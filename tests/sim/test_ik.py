@@ -86,3 +86,36 @@ def test_safety_limit_lifts_tool_above_table():
     tip_z = (Tq[:3, :3] @ pts.T + Tq[:3, 3:]).T[:, 2]
     assert tip_z.min() > 0.01 - 1e-3
     np.testing.assert_allclose(Tq[2, 3], 0.16, atol=1e-3)
+
+
+def test_trajectory_ik_stays_on_one_branch_through_a_pour():
+    """The demonstrator's scoop of test scene trial_seed(0, 25): warm-started waypoint by
+    waypoint from home, the pour drives the xArm 7's warm start into a joint limit and a restart
+    of another branch takes over (one joint swings ~4.8 rad between two 5-fps waypoints, beyond
+    the arm's ~3 rad/s). The trajectory solver then re-solves from the other branches at the
+    first waypoint: every waypoint reached, no step above max_joint_step; FK of the solution
+    checked against MuJoCo's own kinematics."""
+    import dataclasses
+
+    from dreamitate_jax import evaluate as ev
+    from dreamitate_jax.sim import demonstrator as dm
+    from dreamitate_jax.sim import execute as ex
+
+    r = dm.run_demonstration("scooping", ev.trial_seed(0, 25), "test", cfg=dm.DemoConfig(fps=5.0, hand=False))
+    T = jnp.asarray(np.asarray(r.T_world_tool[1:13]), jnp.float32)
+    m = r.scene.compile()
+    h = ex.arm_handles(m, r.scene)
+    d = ex.initial_data(m, h)
+    kin = h[0].kin
+    q0 = jnp.asarray(d.qpos[list(h[0].qadr)], jnp.float32)
+    cfg = ex.ExecConfig().ik
+    one_branch = ik.solve_ik_trajectory(kin, T, q0, dataclasses.replace(cfg, max_joint_step=np.inf))
+    assert np.abs(np.diff(np.asarray(one_branch.q), axis=0)).max() > 4.0  # the branch change
+    sol = ik.solve_ik_trajectory(kin, T, q0, cfg)
+    assert bool(np.all(np.asarray(sol.reachable)))
+    assert np.abs(np.diff(np.asarray(sol.q), axis=0)).max() <= 2.2
+    site = m.site("tool_site").id
+    for q, Tk in zip(np.asarray(sol.q), np.asarray(T)):
+        d.qpos[list(h[0].qadr)] = q
+        mujoco.mj_kinematics(m, d)
+        assert np.linalg.norm(d.site_xpos[site] - Tk[:3, 3]) < 2e-3
