@@ -54,6 +54,7 @@ from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.data.clips import task_spec
 from dreamitate_jax.sim import hand as hand_mod
 from dreamitate_jax.sim import scenes, tools
+from dreamitate_jax.sim.tasks import sweeping as sw
 
 __all__ = ["DEMO_TASKS", "DemoConfig", "DemoResult", "scene_key", "demo_scene_xml", "min_jerk", "tool_body_names",
            "hand_body_names", "tool_geom_prefixes", "object_extents", "ROT_SHOULDERS",
@@ -801,8 +802,6 @@ PUSH_SUCCESS_ROT_DEG = 10.0
 
 # ---------------------------------------------------------------- sweeping
 
-_BRUSH_HALF_T = 0.02  # brush collision half-thickness along the sweep (tool y; sweeping.BRUSH_HALF_T)
-_BRUSH_HALF_L = 0.06  # half-length across the sweep (tool x; sweeping.BRUSH_HALF_L)
 _SWEEP_Z = 0.175 + 0.002
 _DISTRACTOR_R = 0.045  # bound on a distractor's footprint radius
 
@@ -864,8 +863,6 @@ class _SweepDemo:
         return np.array([d.qpos[a:a + 2] for a in self.qadr[: self.n]])
 
     def _routes(self, parts, target, obstacles, radii=None):
-        from dreamitate_jax.sim.tasks import sweeping as sw
-
         out = []
         for i, p in enumerate(parts):
             d = target - p
@@ -881,7 +878,7 @@ class _SweepDemo:
                 pts, s = _bezier(p, W, G)
                 cl_part = _clearance(pts, obstacles) - _DISTRACTOR_R - 0.008
                 # the brush sweeps a corridor of its half-length either side of the path
-                cl_brush = _clearance(pts[:-20], obstacles) - _DISTRACTOR_R - _BRUSH_HALF_L
+                cl_brush = _clearance(pts[:-20], obstacles) - _DISTRACTOR_R - sw.BRUSH_HALF_L
                 inb = np.all(np.abs(pts) < [0.3, 0.2])
                 if cl_part < 0.004 or not inb:
                     continue
@@ -918,7 +915,7 @@ class _SweepDemo:
         T = min(left, max(L / 0.08, L / _sweep_v_curve(pts, s), left * self.rng.uniform(0.75, 1.0)))
         tau_tab, sig_tab = _speed_table(L, T)
         heads = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
-        back = 0.008 + _BRUSH_HALF_T + 0.004
+        back = sw.BRUSH_BACK  # the head's centre behind the bean (sweeping.brush_hits assumes the same)
         self.choices = dict(particle=int(i), route=side, length_m=round(L, 4))
         self.path = (pts, s, heads)
 
@@ -957,7 +954,6 @@ class _SweepDemo:
         return segs, (p0 + up, y0)
 
     def result(self, d, rig):
-        from dreamitate_jax.sim.tasks import sweeping as sw
 
         parts = np.array([d.qpos[a:a + 2] for a in self.qadr])
         met = sw.metric(parts, np.asarray(self.meta["target"]), self.n)
