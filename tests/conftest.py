@@ -9,9 +9,36 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # uses the same folder rather than the user's ~/.cache
 os.environ.setdefault("DREAMITATE_JAX_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".pytest_cache", "xla"))
 
+# XLA's CPU backend spends most of this suite compiling (on 2 cores about half of a cold run):
+# tests compile with most optimisations off (2-3x faster compiles; measured on this suite,
+# benchmarks-free), except those marked ``xla_opt``, whose compiled programs do the work (the
+# tracker: at -O0 its clips take 3-6x longer). Subprocesses under test inherit the setting.
+# DREAMITATE_TEST_XLA_OPT=1 compiles every test at full optimisation, as users' programs are.
+FULL_OPT = os.environ.get("DREAMITATE_TEST_XLA_OPT", "0") not in ("0", "", "no", "false")
+if not FULL_OPT:
+    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
 from dreamitate_jax.jaxcache import enable_compilation_cache  # noqa: E402
 
 enable_compilation_cache()
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xla_opt: compiled at XLA's full optimisation (execution-bound tests)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Before the test's fixtures (a module fixture is set up with its first test): the test's
+    optimisation level. The flag is read at each compilation (and is part of the persistent
+    cache's key); a program compiled earlier in the process is reused whatever it was compiled
+    with."""
+    fast = not FULL_OPT and item.get_closest_marker("xla_opt") is None
+    jax.config.update("jax_disable_most_optimizations", fast)
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if fast else "0"  # for the test's subprocesses
 
 try:  # the PyTorch references run far faster single-threaded on this 2-core machine
     import torch

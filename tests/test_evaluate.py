@@ -83,6 +83,7 @@ class _TruthTracker:
                            np.ones(n, bool))
 
 
+@pytest.mark.xla_opt  # tracks clips (tests/conftest.py)
 def test_closed_loop_bookkeeping_and_rerun(tmp_path):
     sc = _scene(0, size=(2 * W, 2 * H))
     tracker = _TruthTracker(sc)

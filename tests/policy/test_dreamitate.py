@@ -15,6 +15,9 @@ import pytest
 from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.policy import dreamitate as dp
 
+# the tracker runs here: compiled at full optimisation (tests/conftest.py)
+pytestmark = pytest.mark.xla_opt
+
 
 # ----------------------------------------------------------------------------- pure steps
 

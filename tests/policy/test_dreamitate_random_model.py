@@ -10,6 +10,9 @@ from dreamitate_jax.policy import dreamitate as dp
 from dreamitate_jax.tracking.refine import RefineConfig
 from dreamitate_jax.tracking.track import TrackConfig
 
+# the tracker runs here: compiled at full optimisation (tests/conftest.py)
+pytestmark = pytest.mark.xla_opt
+
 
 @pytest.mark.slow
 def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):

@@ -7,6 +7,9 @@ import pytest
 
 from dreamitate_jax.policy import dreamitate as dp
 
+# the tracker runs here: compiled at full optimisation (tests/conftest.py)
+pytestmark = pytest.mark.xla_opt
+
 # the policy's tracker settings at 192x112
 TRACK = dp.default_track_config(192, 112, "pusher")
 

@@ -211,6 +211,7 @@ def test_box_centre_triangulates_the_boxes_like_opencv():
     assert not bool(_box_centre(obs[0], lost, jnp.asarray(T_c1_c2, jnp.float32))[1])
 
 
+@pytest.mark.xla_opt  # renders hundreds of poses (tests/conftest.py)
 @pytest.mark.parametrize("tool", ["pusher", "scooper", "brush", "gripper_left"])
 def test_contour_edge_budget_covers_the_tools_seen_anywhere(tool):
     """The edge budget the tracker sets per mesh (from the rotation hypotheses seen at two fixed
