@@ -9,14 +9,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # uses the same folder rather than the user's ~/.cache
 os.environ.setdefault("DREAMITATE_JAX_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".pytest_cache", "xla"))
 
-# XLA's CPU backend spends most of this suite compiling (on 2 cores about half of a cold run):
-# tests compile with most optimisations off (2-3x faster compiles; measured on this suite,
-# benchmarks-free), except those marked ``xla_opt``, whose compiled programs do the work (the
-# tracker: at -O0 its clips take 3-6x longer). Subprocesses under test inherit the setting.
-# DREAMITATE_TEST_XLA_OPT=1 compiles every test at full optimisation, as users' programs are.
+# XLA's CPU backend spends about half of a cold run of this suite compiling (2 cores): tests
+# compile with most optimisations off (2-3x faster compiles), except those marked ``xla_opt``,
+# whose compiled programs do the work (the tracker: at -O0 its clips take 3-6x longer); see
+# pytest_runtest_setup. DREAMITATE_TEST_XLA_OPT=1 compiles every test at full optimisation.
 FULL_OPT = os.environ.get("DREAMITATE_TEST_XLA_OPT", "0") not in ("0", "", "no", "false")
-if not FULL_OPT:
-    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -24,10 +21,6 @@ import pytest  # noqa: E402
 from dreamitate_jax.jaxcache import enable_compilation_cache  # noqa: E402
 
 enable_compilation_cache()
-
-
-def pytest_configure(config):
-    config.addinivalue_line("markers", "xla_opt: compiled at XLA's full optimisation (execution-bound tests)")
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -954,7 +954,6 @@ class _SweepDemo:
         return segs, (p0 + up, y0)
 
     def result(self, d, rig):
-
         parts = np.array([d.qpos[a:a + 2] for a in self.qadr])
         met = sw.metric(parts, np.asarray(self.meta["target"]), self.n)
         return bool(met["success"]), dict(min_dist_m=float(met["min_dist"]), choices=self.choices), \
