@@ -181,15 +181,18 @@ def _fk_local(kin: ArmKinematics, q):
     """Flange position/rotation and joint axes/anchors in the arm-base frame: same recursion as
     MuJoCo's ``mj_kinematics`` for a hinge chain (xpos = xpos_parent + R_parent pos,
     R = R_parent R_body R_hinge(q))."""
-    R = jnp.eye(3, dtype=jnp.float32)
-    p = jnp.zeros(3, jnp.float32)
+    eye = jnp.eye(3, dtype=jnp.float32)
+    K = geo.hat(kin.axis)  # (N, 3, 3); MuJoCo normalises joint axes, so Rodrigues needs no angle
+    K2 = K @ K
+    s, c = jnp.sin(q), jnp.cos(q)
+    R, p = eye, jnp.zeros(3, jnp.float32)
     axes, anchors = [], []
     for i in range(kin.axis.shape[0]):
         p = p + R @ kin.body_pos[i]
         R = R @ kin.body_rot[i]
         axes.append(R @ kin.axis[i])
         anchors.append(p)
-        R = R @ geo.so3_exp(kin.axis[i] * q[i])
+        R = R @ (eye + s[i] * K[i] + (1.0 - c[i]) * K2[i])
     pf = p + R @ kin.flange_pos
     Rf = R @ kin.flange_rot
     return pf, Rf, jnp.stack(axes), jnp.stack(anchors)
@@ -258,22 +261,28 @@ def _dls(kin: ArmKinematics, T_local, q0, cfg: IKConfig):
     return q, jnp.linalg.norm(e[:3]), jnp.linalg.norm(e[3:])
 
 
+def _solve_seeds(kin: ArmKinematics, T_world_tool, q_init, cfg: IKConfig):
+    """DLS from the warm start and each restart seed: per-seed ``(q (S, N), pos_err (S,),
+    rot_err (S,), ok (S,))``, the target after the safety limit, ``clamped`` and the index of
+    the seed :func:`solve_ik` keeps."""
+    T_world_tool = jnp.asarray(T_world_tool, jnp.float32)
+    T, clamped = apply_safety_limit(T_world_tool, kin.tool_points, cfg.z_min)
+    T_local = geo.pose_inverse(kin.base_pose) @ T
+    seeds = jnp.concatenate([q_init[None], _restart_seeds(kin, cfg.restarts)], 0)
+    qs, pe, re = jax.vmap(lambda s: _dls(kin, T_local, s, cfg))(seeds)
+    ok = (pe < cfg.pos_tol) & (re < cfg.rot_tol)
+    # prefer the warm start's branch when it converged (continuity along trajectories)
+    cost = jnp.where(ok, 0.0, pe + cfg.rot_weight * re) + jnp.arange(pe.shape[0]) * 1e-9
+    return qs, pe, re, ok, T, clamped, jnp.argmin(cost)
+
+
 def solve_ik(kin: ArmKinematics, T_world_tool, q_init=None, cfg: IKConfig = IKConfig()) -> IKResult:
     """Joint angles placing the tool frame at ``T_world_tool (4, 4)``.
 
     ``q_init (N,)`` warm start (default: home).  ``vmap`` over targets / warm starts / ``kin``.
     """
-    T_world_tool = jnp.asarray(T_world_tool, jnp.float32)
-    T, clamped = apply_safety_limit(T_world_tool, kin.tool_points, cfg.z_min)
-    T_local = geo.pose_inverse(kin.base_pose) @ T
     q_init = kin.home if q_init is None else jnp.asarray(q_init, jnp.float32)
-    seeds = jnp.concatenate([q_init[None], _restart_seeds(kin, cfg.restarts)], 0)
-    qs, pe, re = jax.vmap(lambda s: _dls(kin, T_local, s, cfg))(seeds)
-    cost = pe + cfg.rot_weight * re
-    # prefer the warm start's branch when it converged (continuity along trajectories)
-    ok = (pe < cfg.pos_tol) & (re < cfg.rot_tol)
-    cost = jnp.where(ok, 0.0, cost) + jnp.arange(cost.shape[0]) * 1e-9
-    i = jnp.argmin(cost)
+    qs, pe, re, ok, T, clamped, i = _solve_seeds(kin, T_world_tool, q_init, cfg)
     return IKResult(qs[i], pe[i], re[i], ok[i], clamped, T)
 
 
@@ -284,43 +293,62 @@ def solve_ik_trajectory(kin: ArmKinematics, T_traj, q_init=None, cfg: IKConfig =
     Where the warm start fails (a joint at its limit) a seed of another IK branch takes over and
     some joint swings by several radians between two waypoints -- more than the arm can move
     in a waypoint interval. When the largest joint step along the trajectory exceeds
-    ``cfg.max_joint_step``, the trajectory is also solved from each seed's branch at the first
-    waypoint, and of those reaching every waypoint the one with the smallest largest step is
-    taken (the scooping demonstrations' pours: 4.8 rad -> see experiments/RESULTS.md).
+    ``cfg.max_joint_step``, the trajectory is also solved from each other seed's branch at the
+    first waypoint, and of those reaching every waypoint the one with the smallest largest step
+    is taken (the scooping demonstrations' pours: 4.8 rad -> see experiments/RESULTS.md).
     Returns an :class:`IKResult` with leading dim T.
+
+    The branches are tried one after another in a ``while_loop`` around a single copy of the
+    waypoint scan, stopping after the first when it is smooth: a quarter of the program a
+    ``cond`` between one branch and all of them in a batch compiles to, and under ``vmap`` (a
+    ``cond`` there computes both sides) only as many passes as the worst trial needs.
     """
     q0 = kin.home if q_init is None else jnp.asarray(q_init, jnp.float32)
-    first = solve_ik(kin, T_traj[0], q0, cfg)
+    qs, pe, re, ok, T0, clamped0, i_best = _solve_seeds(kin, T_traj[0], q0, cfg)
     cfg_rest = dataclasses.replace(cfg, restarts=min(cfg.restarts, 2))
 
     def step(q, T):
         r = solve_ik(kin, T, q, cfg_rest)
         return r.q, r
 
-    def along(first_r):
-        _, rest = jax.lax.scan(step, first_r.q, T_traj[1:])
-        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), first_r, rest)
+    def along(i):
+        first = IKResult(qs[i], pe[i], re[i], ok[i], clamped0, T0)
+        if T_traj.shape[0] == 1:
+            return jax.tree_util.tree_map(lambda a: a[None], first)
+        _, rest = jax.lax.scan(step, first.q, T_traj[1:])
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), first, rest)
+
+    if cfg.restarts == 0 or T_traj.shape[0] < 2:
+        return along(i_best)
 
     def largest_step(r):
-        return jnp.max(jnp.abs(jnp.diff(r.q, axis=0))) if T_traj.shape[0] > 1 else jnp.zeros(())
+        return jnp.max(jnp.abs(jnp.diff(r.q, axis=0)))
 
-    default = along(first)
-    if cfg.restarts == 0 or T_traj.shape[0] < 2:
-        return default
-    seeds = jnp.concatenate([q0[None], _restart_seeds(kin, cfg.restarts)], 0)
-    cfg_one = dataclasses.replace(cfg, restarts=0)
+    def key(r):  # smallest largest step among the branches reaching every waypoint
+        return jnp.where(jnp.all(r.reachable), largest_step(r), jnp.inf)
 
-    def others(_):
-        firsts = jax.vmap(lambda sd: solve_ik(kin, T_traj[0], sd, cfg_one))(seeds)
-        alts = jax.vmap(along)(firsts)
-        cand = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), default, alts)
-        ok = jnp.all(cand.reachable, -1)
-        steps = jax.vmap(largest_step)(cand)
-        i = jnp.argmin(jnp.where(ok, steps, jnp.inf) + jnp.arange(steps.shape[0]) * 1e-6)
-        i = jnp.where(jnp.any(ok), i, 0)
-        return jax.tree_util.tree_map(lambda a: a[i], cand)
+    n = qs.shape[0]
+    idx = jnp.arange(n)
+    order = jnp.argsort(jnp.where(idx == i_best, -1, idx))  # the chosen seed first, then the rest
 
-    return jax.lax.cond(largest_step(default) > cfg.max_joint_step, others, lambda _: default, None)
+    def body(carry):
+        k, best, best_key, need = carry
+        r = along(order[k])
+        kr = key(r)
+        take = (k == 0) | (kr < best_key)  # the first branch is the fallback when none reaches all
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(take, b, a), best, r)
+        need = jnp.where(k == 0, largest_step(r) > cfg.max_joint_step, need)
+        return k + 1, best, jnp.where(take, kr, best_key), need
+
+    def cond(carry):
+        k, _, _, need = carry
+        return (k == 0) | (need & (k < n))
+
+    Tn, N = T_traj.shape[0], q0.shape[0]
+    blank = IKResult(jnp.zeros((Tn, N), jnp.float32), jnp.zeros(Tn, jnp.float32), jnp.zeros(Tn, jnp.float32),
+                     jnp.zeros(Tn, bool), jnp.zeros(Tn, bool), jnp.zeros((Tn, 4, 4), jnp.float32))
+    init = (jnp.asarray(0), blank, jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(False))
+    return jax.lax.while_loop(cond, body, init)[1]
 
 
 solve_ik_jit = jax.jit(solve_ik, static_argnames=("cfg",))
