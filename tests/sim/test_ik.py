@@ -114,6 +114,14 @@ def test_trajectory_ik_stays_on_one_branch_through_a_pour():
     sol = ik.solve_ik_trajectory(kin, T, q0, cfg)
     assert bool(np.all(np.asarray(sol.reachable)))
     assert np.abs(np.diff(np.asarray(sol.q), axis=0)).max() <= 2.2
+    # vmapped beside a trajectory that needs no search (the branch loop runs on for one trial
+    # only): each trial gets what it gets alone
+    T_still = jnp.broadcast_to(T[:1], T.shape)
+    both = jax.vmap(lambda tr: ik.solve_ik_trajectory(kin, tr, q0, cfg))(jnp.stack([T, T_still]))
+    still = ik.solve_ik_trajectory(kin, T_still, q0, cfg)
+    np.testing.assert_allclose(np.asarray(both.q[0]), np.asarray(sol.q), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(both.q[1]), np.asarray(still.q), atol=1e-5)
+    assert np.abs(np.diff(np.asarray(still.q), axis=0)).max() < 1e-3
     site = m.site("tool_site").id
     for q, Tk in zip(np.asarray(sol.q), np.asarray(T)):
         d.qpos[list(h[0].qadr)] = q
