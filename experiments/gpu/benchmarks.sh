@@ -12,6 +12,7 @@ for stage in ${STAGES:-track sim train unet}; do
     # the shipped push-shape options beside the earlier 20 line-search iterations, same machine
     simls) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200 --c-steps 500 --opt ls_iterations=20";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
+    ik) cmd="python3 benchmarks/ik_trajectory.py --batch 4096";;  # trajectory IK: compile, one, vmapped over trials
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
     gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
