@@ -17,6 +17,10 @@ from dreamitate_jax.tracking.metrics import rotation_error_deg, translation_erro
 from dreamitate_jax.tracking.refine import RefineConfig, super_fibonacci_rotations  # noqa: E402
 from dreamitate_jax.tracking.track import TrackConfig, track_stereo_video  # noqa: E402
 
+# the whole module compiles at full optimisation (tests/conftest.py): the tracker's clips run
+# 3-6x slower at -O0, and this module took 95 s that way against 127 s at -O0 (cold, 2-core CPU)
+pytestmark = pytest.mark.xla_opt
+
 W, H = 256, 150
 
 TINY = TrackConfig(
@@ -211,7 +215,6 @@ def test_box_centre_triangulates_the_boxes_like_opencv():
     assert not bool(_box_centre(obs[0], lost, jnp.asarray(T_c1_c2, jnp.float32))[1])
 
 
-@pytest.mark.xla_opt  # renders hundreds of poses (tests/conftest.py)
 @pytest.mark.parametrize("tool", ["pusher", "scooper", "brush", "gripper_left"])
 def test_contour_edge_budget_covers_the_tools_seen_anywhere(tool):
     """The edge budget the tracker sets per mesh (from the rotation hypotheses seen at two fixed
