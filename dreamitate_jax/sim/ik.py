@@ -321,12 +321,6 @@ def solve_ik_trajectory(kin: ArmKinematics, T_traj, q_init=None, cfg: IKConfig =
     if cfg.restarts == 0 or T_traj.shape[0] < 2:
         return along(i_best)
 
-    def largest_step(r):
-        return jnp.max(jnp.abs(jnp.diff(r.q, axis=0)))
-
-    def key(r):  # smallest largest step among the branches reaching every waypoint
-        return jnp.where(jnp.all(r.reachable), largest_step(r), jnp.inf)
-
     n = qs.shape[0]
     idx = jnp.arange(n)
     order = jnp.argsort(jnp.where(idx == i_best, -1, idx))  # the chosen seed first, then the rest
@@ -334,10 +328,11 @@ def solve_ik_trajectory(kin: ArmKinematics, T_traj, q_init=None, cfg: IKConfig =
     def body(carry):
         k, best, best_key, need = carry
         r = along(order[k])
-        kr = key(r)
+        step_max = jnp.max(jnp.abs(jnp.diff(r.q, axis=0)))  # the largest joint step
+        kr = jnp.where(jnp.all(r.reachable), step_max, jnp.inf)  # smallest among those reaching all
         take = (k == 0) | (kr < best_key)  # the first branch is the fallback when none reaches all
         best = jax.tree_util.tree_map(lambda a, b: jnp.where(take, b, a), best, r)
-        need = jnp.where(k == 0, largest_step(r) > cfg.max_joint_step, need)
+        need = jnp.where(k == 0, step_max > cfg.max_joint_step, need)
         return k + 1, best, jnp.where(take, kr, best_key), need
 
     def cond(carry):

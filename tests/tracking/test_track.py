@@ -18,7 +18,7 @@ from dreamitate_jax.tracking.refine import RefineConfig, super_fibonacci_rotatio
 from dreamitate_jax.tracking.track import TrackConfig, track_stereo_video  # noqa: E402
 
 # the whole module compiles at full optimisation (tests/conftest.py): the tracker's clips run
-# 3-6x slower at -O0, and this module took 95 s that way against 127 s at -O0 (cold, 2-core CPU)
+# 3-6x slower at -O0; the module took 95 s at full optimisation, 127 s at -O0 (cold, 2-core CPU)
 pytestmark = pytest.mark.xla_opt
 
 W, H = 256, 150
