@@ -15,7 +15,8 @@ so that faces share edges.
 
 Meshes enter through :func:`load_mesh` (files, via trimesh) or :func:`make_mesh` (arrays). Both
 validate: non-empty, finite vertices, faces that index existing vertices; degenerate faces
-(repeated indices or zero area) are removed with a warning. Units are always stated by the caller
+(repeated indices or zero area) are removed with a warning; a closed mesh wound inwards is
+turned outwards (the rasteriser takes its colours from the faces seen from the front). Units are always stated by the caller
 ("m" or "mm"), never guessed from the extent.
 
 :func:`decimate` reduces a mesh to a face budget (trimesh's quadric decimation when the optional
@@ -151,6 +152,12 @@ def _clean(verts, faces, face_colors, name: str, warn: bool = True):
         if warn:
             warnings.warn(f"{name}: removed {int(bad.sum())} degenerate face(s) of {f.shape[0]}")
         f, c = f[~bad], c[~bad]
+    # outward winding (what the rasteriser's colour takes as front faces): a closed mesh with a
+    # negative signed volume is wound inwards throughout, so every face is flipped
+    a = np.sort(np.stack([f, np.roll(f, -1, 1)], -1).reshape(-1, 2), -1)
+    _, counts = np.unique(a, axis=0, return_counts=True)
+    if np.all(counts == 2) and np.einsum("fi,fi->f", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() < 0:
+        f = f[:, ::-1].copy()
     # drop unreferenced vertices, keep order
     used = np.unique(f)
     if len(used) < len(v):

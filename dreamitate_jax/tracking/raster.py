@@ -54,9 +54,11 @@ class RasterConfig:
 
     size: crop side S (the render is S x S pixels).
     tile: pixels per chunk of the ``lax.map`` (memory ~ tile x faces x 20 floats).
-    gamma: soft z-buffer temperature on the normalised inverse depth (SoftRas' gamma).
-    bg_eps: the background's normalised inverse depth in the z-buffer (SoftRas' epsilon).
-    with_color: also compute depth and colour (the silhouette alone is ~2x cheaper).
+    gamma: soft z-buffer temperature on the normalised inverse depth (SoftRas' gamma): a face
+      behind the nearest one covering the pixel loses ``|zn - zn*| / gamma`` of log weight.
+    with_color: also compute depth and colour (the silhouette alone is ~2x cheaper); these come
+      from the faces seen from the front only (outward winding: :mod:`.mesh` orients closed
+      meshes so), the silhouette from all.
     aggregation: "prod" -- SoftRas' ``1 - prod_j (1 - D_j)``; "contour" -- ``sigmoid(d / s)`` with
       ``d`` the signed distance of the pixel to the silhouette's external contour (edges whose
       two faces face opposite ways in the projection and that have empty space on one side;
@@ -75,7 +77,6 @@ class RasterConfig:
     size: int = 64
     tile: int = 1024
     gamma: float = 1e-2
-    bg_eps: float = 1e-3
     with_color: bool = True
     aggregation: str = "prod"
     max_edges: Optional[int] = None
@@ -284,12 +285,25 @@ def _tile_render(pix, fs, es, zinv, zn_lo, zn_hi, colors, bg_rgb, inv_s, cfg: Ra
     bary = bary / jnp.maximum(jnp.sum(bary, -1, keepdims=True), 1e-6)
     zinv_p = jnp.sum(bary * zinv[None], -1)  # (P, F)
     zn = (zinv_p - zn_lo) / (zn_hi - zn_lo)  # near -> 1, far -> 0
-    logit = jax.nn.log_sigmoid(sd) + zn / cfg.gamma
-    logit = jnp.where(nondeg[None], logit, -jnp.inf)
-    bg = jnp.full(logit.shape[:1] + (1,), cfg.bg_eps / cfg.gamma, logit.dtype)
-    wts = jax.nn.softmax(jnp.concatenate([logit, bg], -1), axis=-1)  # (P, F + 1)
-    wf, wb = wts[:, :-1], wts[:, -1]
-    rgb = wf @ colors + wb[:, None] * bg_rgb[None]
+    # the weights of colour and depth: SoftRas' coverage term log sigmoid(sd), less |zn - zn*| /
+    # gamma, with zn* the inverse depth of the nearest front face covering the pixel (else of the
+    # front face nearest to covering it; not differentiated). SoftRas' + zn / gamma let a nearer
+    # face a few pixels away outweigh the face covering the pixel (the scooper's green rim was
+    # painted over its lining); back faces take no part (behind a thin wall -- the cup's 3 mm wall
+    # and its lining -- the inner side's colour came through). Front faces project clockwise in
+    # the image (y down) for outward winding, which closed meshes get at load (:mod:`.mesh`)
+    usable = nondeg & (fs["area_signed"] < 0.0)  # (F,)
+    cov = inside & usable[None]
+    zn_cov = jnp.max(jnp.where(cov, zn, -jnp.inf), -1)
+    nearest = jnp.argmax(jnp.where(usable[None], sd, -jnp.inf), -1)
+    zn_star = jnp.where(jnp.any(cov, -1), zn_cov, jnp.take_along_axis(zn, nearest[:, None], -1)[:, 0])
+    zn_star = jax.lax.stop_gradient(zn_star)
+    logit = jax.nn.log_sigmoid(sd) - jnp.abs(zn - zn_star[:, None]) / cfg.gamma
+    logit = jnp.where(usable[None], logit, -1e30)
+    # the faces share the silhouette's coverage, the background the rest: an edge between two
+    # faces of one surface is not a gap (per-face terms there gave the background a third)
+    wf = sil[:, None] * jax.nn.softmax(logit, axis=-1) * jnp.any(usable)  # (P, F)
+    rgb = wf @ colors + (1.0 - jnp.sum(wf, -1))[:, None] * bg_rgb[None]
     depth = jnp.sum(wf / zinv_p, -1) / jnp.maximum(jnp.sum(wf, -1), 1e-12)
     depth = jnp.where(jnp.sum(wf, -1) > 1e-6, depth, 0.0)
     return sil, depth, rgb

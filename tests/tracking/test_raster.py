@@ -120,9 +120,13 @@ def test_depth_and_colour_vs_ray_casting():
     sel = same.ravel() & hit
     assert sel.sum() > 60
     np.testing.assert_allclose(np.asarray(r.depth).ravel()[sel], z[sel], atol=1e-3)
-    # colour: the soft z-buffer lets faces just behind (gamma) leak a few percent into some pixels
     cerr = np.abs(np.asarray(r.rgb).reshape(-1, 3)[sel] - np.asarray(mesh.face_colors)[fid[sel]]).max(-1)
     assert np.percentile(cerr, 90) < 0.01 and cerr.max() < 0.05
+    # every hit pixel, edges and creases too: only the nearest face covering the pixel shows (a
+    # nearer face a few pixels away or a face behind took up to 0.79 of the colour and 12 mm of
+    # depth before the depth term was made relative to it: 0.18 and 0.5 mm now)
+    aerr = np.abs(np.asarray(r.rgb).reshape(-1, 3)[hit] - np.asarray(mesh.face_colors)[fid[hit]]).max(-1)
+    assert aerr.max() < 0.25 and np.abs(np.asarray(r.depth).ravel()[hit] - z[hit]).max() < 1e-3
     sil = np.asarray(r.sil).ravel()
     assert np.all(sil[sel] > 0.99)
 
