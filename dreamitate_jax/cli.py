@@ -78,7 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mesh", required=True, help="the tool's CAD mesh (OBJ, STL, PLY)")
     t.add_argument("--units", required=True, choices=("m", "mm"), help="units of the mesh file's coordinates")
     t.add_argument("--out", required=True, help="output .npz (a .json with the same content is written beside it)")
-    t.add_argument("--tool-rgb", default=None, help="the tool's colour R,G,B (0..255) for colour segmentation")
+    t.add_argument("--tool-rgb", default=None, help="the tool's colour R,G,B (0..255) for colour segmentation; a tool "
+                   "with parts of other colours: its own first, then the others, separated by ; "
+                   "(those parts are then unknown to the silhouette and the poses are also chosen by colour)")
     t.add_argument("--base-extrinsic", default=None,
                    help="JSON with T_base_cam1 (camera 1 in the robot base frame): also writes T_base_tool")
     t.add_argument("--symmetry", type=int, default=1,

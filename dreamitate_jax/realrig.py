@@ -129,16 +129,21 @@ DEFAULT_PACKING = dict(num_frames=25, split=13, fps=6.0)
 
 
 def parse_rgb(text: str | None):
-    """``"242,217,25"`` -> (242, 217, 25); None stays None."""
+    """``"242,217,25"`` -> (242, 217, 25); several colours separated by ``;`` (a tool with parts
+    of other colours, its own first: ``"38,204,63;38,89,242"``) -> a tuple of such triples; None
+    stays None."""
     if text is None:
         return None
-    try:
-        vals = tuple(int(v) for v in str(text).split(","))
-    except ValueError:
-        raise ValueError(f"--tool-rgb {text!r}: expected R,G,B integers in 0..255") from None
-    if len(vals) != 3 or not all(0 <= v <= 255 for v in vals):
-        raise ValueError(f"--tool-rgb {text!r}: expected three integers R,G,B in 0..255")
-    return vals
+    cols = []
+    for part in str(text).split(";"):
+        try:
+            vals = tuple(int(v) for v in part.split(","))
+        except ValueError:
+            raise ValueError(f"--tool-rgb {text!r}: expected R,G,B integers in 0..255 (colours separated by ;)") from None
+        if len(vals) != 3 or not all(0 <= v <= 255 for v in vals):
+            raise ValueError(f"--tool-rgb {text!r}: expected three integers R,G,B in 0..255 per colour")
+        cols.append(vals)
+    return cols[0] if len(cols) == 1 else tuple(cols)
 
 
 def load_base_extrinsic(path) -> np.ndarray:
@@ -249,6 +254,12 @@ def track_video(video: str, rig_path: str, mesh_path: str, units: str, out: str,
         from .policy.dreamitate import default_track_config
 
         config = default_track_config(f1.shape[2], f1.shape[1], symmetry=symmetry)
+        if tool_rgb is not None and np.ndim(tool_rgb) == 2 and len(tool_rgb) > 1:  # accents: choose by colour too
+            from dataclasses import replace
+
+            from .policy.dreamitate import ACCENT_COLOR_SELECT
+
+            config = replace(config, color_select=ACCENT_COLOR_SELECT)
     res = track_stereo_video(f1, f2, rig, mesh, tool_rgb, config=config, background1=bg1, background2=bg2)
     T_c1 = np.asarray(res.T_cam1_tool, np.float64)
     valid = np.asarray(res.valid, bool)

@@ -11,6 +11,7 @@ frames. Written per scene: both outcomes, the flag reason if any, and per tool t
 frames and the median / worst translation and rotation error of the valid ones.
 
     python experiments/oracle_tasks.py --task sweeping [--n 8] [--seed 0] [--size 192x112] [--out out/oracle_<task>]
+        [--color-select W] [--color-weight W]
 """
 from __future__ import annotations
 
@@ -92,13 +93,29 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="192x112")
     p.add_argument("--out", default=None)
+    p.add_argument("--color-select", type=float, default=None,
+                   help="the weight of the candidates' colour cost (TrackConfig.color_select); default: "
+                        "default_track_config's (0.5 for a tool with accents, the scooper)")
+    p.add_argument("--color-weight", type=float, default=None,
+                   help="the LM's chromaticity residual weight (RefineConfig.color_weight); default: 0")
     a = p.parse_args(argv)
     enable_compilation_cache()  # the tracker compiles for ~1 min on a CPU; reruns load it
     adapter = ev.task_adapter(a.task)
     W, H = (int(v) for v in a.size.split("x"))
     out = Path(a.out or f"out/oracle_{adapter.name}")
     out.mkdir(parents=True, exist_ok=True)
-    track_real = dp.make_tools_track_fn(adapter.tool, (W, H))
+    config = None
+    if a.color_weight is not None or a.color_select is not None:
+        import dataclasses
+
+        if len(adapter.tools) > 1:
+            raise SystemExit("--color-select / --color-weight: one tool only")
+        config = dp.default_track_config(W, H, adapter.tool)
+        if a.color_weight is not None:
+            config = dataclasses.replace(config, refine=dataclasses.replace(config.refine, color_weight=a.color_weight))
+        if a.color_select is not None:
+            config = dataclasses.replace(config, color_select=a.color_select)
+    track_real = dp.make_tools_track_fn(adapter.tool, (W, H), config)
     res_path = out / "oracle_tasks.json"
     rows = json.loads(res_path.read_text())["rows"] if res_path.exists() else []
     done = {r["seed"] for r in rows}

@@ -124,3 +124,19 @@ def test_demo_names_a_missing_checkpoint(tmp_path, capsys):
     rc = cli.main(["demo", "--checkpoint", str(tmp_path / "push_shape_small"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "push_shape_small is missing" in err and len(err.strip().splitlines()) == 1
+
+
+def test_tool_rgb_takes_one_colour_or_several():
+    """``--tool-rgb``: one R,G,B colour, or a tool's colours separated by ``;`` (its own first:
+    the two-tone scooper's green, then its lining's blue, as the policy gives them); malformed
+    refused."""
+    from dreamitate_jax.policy import dreamitate as dp
+    from dreamitate_jax.realrig import parse_rgb
+
+    assert parse_rgb(None) is None and parse_rgb("242,217,25") == (242, 217, 25)
+    assert len(dp.tool_rgb("scooper")) == 3  # one colour
+    scooper = dp.tool_rgb(tools.two_tone_scooper())
+    assert parse_rgb(";".join(",".join(str(v) for v in c) for c in scooper)) == scooper and len(scooper) == 2
+    for bad in ("1,2", "1,2,3;", "300,0,0", "a,b,c", "1,2,3;4,5"):
+        with pytest.raises(ValueError, match="--tool-rgb"):
+            parse_rgb(bad)

@@ -387,6 +387,10 @@ def make_generate_fn(pipeline_cfg, params, cfg: PolicyConfig) -> Callable:
     return generate_fn
 
 
+# TrackConfig.color_select for a tool with parts of other colours (the two-tone scooper's lining)
+ACCENT_COLOR_SELECT = 0.5
+
+
 def default_track_config(width: int, height: int, tool: Optional[str] = None, symmetry: Optional[int] = None):
     """The tracker's settings for frames of ``width x height``.
 
@@ -409,20 +413,28 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     ``axis_smoothing``, ``sweeps``); without them 2 of the 32 test clips (as the loader packs them) and 4 of
     their VAE round trips ended ~15 cm off, flagged valid; with them all 32 clips end within
     6 mm and all 32 round trips within 15 mm (experiments/RESULTS.md, sessions 14-15). Larger
-    frames: the tracker's defaults."""
+    frames: the tracker's defaults. A tool with parts of another colour (``tools.ToolSpec.accents``;
+    ``tool`` may be a ``ToolSpec``, e.g. ``tools.two_tone_scooper()``) is also chosen by its
+    colours (``TrackConfig.color_select = ACCENT_COLOR_SELECT``): seen at 192x112 the scooper's
+    cup, nearly symmetric about the handle, was tracked pouring the wrong way, -80 deg for +100
+    (experiments/RESULTS.md, which also has why the default scooper stays one colour)."""
+    from ..sim import tools
     from ..tracking.refine import RefineConfig
     from ..tracking.track import TrackConfig
 
     n_sym = int(symmetry) if symmetry is not None else TOOL_SYMMETRIES.get(tool, 1)
     if n_sym < 1:
         raise ValueError(f"default_track_config: symmetry order must be >= 1, got {symmetry}")
+    known = isinstance(tool, tools.ToolSpec) or tool in tools.TOOLS
+    color_select = ACCENT_COLOR_SELECT if known and tools.tool_spec(tool).accents else 0.0
     if max(int(width), int(height)) <= 256:
         return TrackConfig(refine=RefineConfig(coarse_size=24, fine_size=48, n_hypotheses=256, top_k=4, coarse_iters=4,
                                                fine_iters=8), coarse_faces=100, fine_faces=200, joint_top_k=2,
                            joint_iters=6, redetect_thresh=0.5, valid_thresh=0.5,
                            axis_turns_deg=tuple(float(a) for a in range(30, 360 // n_sym, 30)),
-                           neighbour_rounds=2, flip_hypotheses=True, axis_smoothing=0.5, sweeps=2)
-    return TrackConfig()
+                           neighbour_rounds=2, flip_hypotheses=True, axis_smoothing=0.5, sweeps=2,
+                           color_select=color_select)
+    return TrackConfig(color_select=color_select)
 
 
 def make_tools_track_fn(tool: str, size, config=None) -> Callable:
@@ -583,7 +595,11 @@ class DreamitatePolicy:
 
 
 def tool_rgb(tool: str) -> tuple:
-    """The tool's colour as 0..255 ints (the tracker's colour segmentation)."""
+    """The tool's colour as 0..255 ints -- with accent parts (the two-tone scooper's lining), a tuple of
+    such triples, the main colour first: what the tracker's colour segmentation takes."""
     from ..sim import tools
 
-    return tuple(int(round(255 * c)) for c in tools.tool_spec(tool).rgba[:3])
+    spec = tools.tool_spec(tool)
+    cols = [tuple(int(round(255 * c)) for c in rgba[:3]) for rgba in [spec.rgba] + [a for _, a in spec.accents]]
+    cols = list(dict.fromkeys(cols))
+    return cols[0] if len(cols) == 1 else tuple(cols)

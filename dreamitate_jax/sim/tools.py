@@ -49,7 +49,9 @@ class ToolSpec:
     ("capsule", p0 (3,), p1 (3,), radius).
     rgba: the tool's colour; tip_points (K, 3): lowest points (safety limit);
     tracked: the part the paper tracks (Appendix D: scooper handle; brush/pusher without
-    handle); mass (kg); friction (sliding)."""
+    handle); mass (kg); friction (sliding); accents: ``(primitive, rgba)`` pairs, visual-only
+    parts in a colour of their own (the scooper's cup lining), carried by the CAD mesh as
+    per-face colours, so a tracker can tell the tool from its near-symmetric turned copy."""
 
     name: str
     arm: str
@@ -60,6 +62,7 @@ class ToolSpec:
     tracked: str
     mass: float = 0.25
     friction: float = 0.8
+    accents: tuple = ()
 
 
 def _ring(r, z, n=8, x0=0.0):
@@ -71,6 +74,18 @@ def _corners(hx, hy, z, cx=0.0):
 
 
 _MOUNT = ("cyl", 0.0, 0.01, 0.032)
+SCOOPER_LINING = (0.15, 0.35, 0.95, 1.0)
+# a blue lining, 1 mm thick, on the scooper's inner cup faces (its opening is towards +x): the
+# accents of the two-tone scooper (:func:`two_tone_scooper`), not the default tool. Seen small
+# (192x112) the cup is nearly symmetric about the handle and the tracker can pour the wrong way
+# round (-80 deg for +100 deg); the lining's colour shows which way the cup opens, but left
+# unknown to the silhouette it costs more than its colour gives back (experiments/RESULTS.md)
+SCOOPER_LINING_PARTS = (
+    ("box", (-0.0165, 0.0, 0.1715), (0.0005, 0.027, 0.0285)),  # on the cup bottom
+    ("box", (0.002, 0.0265, 0.1715), (0.018, 0.0005, 0.0285)),  # on the side walls
+    ("box", (0.002, -0.0265, 0.1715), (0.018, 0.0005, 0.0285)),
+    ("box", (0.002, 0.0, 0.1435), (0.018, 0.026, 0.0005)),  # on the back wall
+)
 
 
 def _gripper(name, side, rgba):
@@ -151,7 +166,18 @@ TOOLS = {
 }
 
 
-def tool_spec(name: str) -> ToolSpec:
+def two_tone_scooper() -> ToolSpec:
+    """The scooper with its cup lined in blue (``SCOOPER_LINING_PARTS``): a tool with accents, for
+    the tracker's colour check (``tracking.track.TrackConfig.color_select``)."""
+    return dataclasses.replace(TOOLS["scooper"], name="scooper_two_tone",
+                               accents=tuple((p, SCOOPER_LINING) for p in SCOOPER_LINING_PARTS))
+
+
+def tool_spec(name) -> ToolSpec:
+    """The :class:`ToolSpec` of tool ``name`` (a spec given instead is returned as it is: the
+    mesh and MJCF builders take either)."""
+    if isinstance(name, ToolSpec):
+        return name
     if name not in TOOLS:
         raise ValueError(f"tool name: unknown tool {name!r}; expected one of {sorted(TOOLS)}")
     return TOOLS[name]
@@ -185,33 +211,53 @@ def _part_mesh(part, sections: int = 32):
     raise ValueError(f"tool part: unknown primitive {kind!r}")
 
 
-def tool_mesh(name: str):
+def _inside(part, pts, tol):
+    """``(N,) bool``: points ``(N, 3)`` inside primitive ``part`` grown by ``tol`` (boxes only)."""
+    if part[0] != "box":
+        raise ValueError(f"tool accent: only boxes are supported, got {part[0]!r}")
+    _, c, h = part
+    return np.all(np.abs(pts - np.asarray(c)) <= np.asarray(h) + tol, axis=-1)
+
+
+def tool_mesh(name):
     """Watertight ``trimesh.Trimesh`` of tool ``name`` (tool frame, metres, face colour = rgba)."""
     import trimesh
 
     spec = tool_spec(name)
-    parts = [_part_mesh(p) for p in spec.parts]
+    parts = [_part_mesh(p) for p in spec.parts] + [_part_mesh(p) for p, _ in spec.accents]
     mesh = trimesh.boolean.union(parts, engine="manifold")
     mesh.merge_vertices()
-    rgba = (np.asarray(spec.rgba) * 255).astype(np.uint8)
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=np.tile(rgba, (len(mesh.faces), 1)))
+    colours = np.tile((np.asarray(spec.rgba) * 255).astype(np.uint8), (len(mesh.faces), 1))
+    centres = mesh.triangles_center
+    for part, rgba in spec.accents:  # a face on an accent's surface takes its colour
+        colours[_inside(part, centres, 1e-6)] = (np.asarray(rgba) * 255).astype(np.uint8)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=colours)
     if not mesh.is_watertight:
-        raise RuntimeError(f"tool {name}: generated mesh is not watertight")
+        raise RuntimeError(f"tool {spec.name}: generated mesh is not watertight")
     return mesh
 
 
-def export_tool_meshes(out_dir: str | os.PathLike = ASSET_DIR) -> list[Path]:
-    """Write ``<name>.obj`` (+ ``.mtl`` colour) and ``<name>.stl`` for every tool; returns paths."""
+def export_tool_meshes(out_dir: str | os.PathLike = ASSET_DIR, names=None) -> list[Path]:
+    """Write ``<name>.obj`` (vertex colours) and ``<name>.stl`` for every tool (or those in
+    ``names``: tool names or :class:`ToolSpec` s); returns paths. OBJ colours are per vertex: a
+    tool with accents is written with its vertices split along the colour seams, so every face
+    reads back its own colour exactly (readers that merge coincident vertices, as
+    :func:`tracking.mesh.load_mesh` does, get the watertight mesh back)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name in TOOLS:
-        mesh = tool_mesh(name)
+    for spec in (tool_spec(n) for n in (TOOLS if names is None else names)):
+        name = spec.name
+        mesh = tool_mesh(spec)
         for ext in ("obj", "stl"):
             p = out / f"{name}.{ext}"
             tmp = out / f".{name}.tmp.{ext}"
             if ext == "obj":
-                text = mesh.export(file_type="obj", include_color=True, include_normals=False)
+                m = mesh
+                if spec.accents:
+                    m = mesh.copy()
+                    m.unmerge_vertices()
+                text = m.export(file_type="obj", include_color=True, include_normals=False)
                 tmp.write_text(text)
             else:
                 tmp.write_bytes(mesh.export(file_type="stl"))
@@ -239,7 +285,7 @@ def _geom_xml(part, name, rgba, extra):
     raise ValueError(f"tool part: unknown primitive {kind!r}")
 
 
-def tool_body_xml(name: str, prefix: str = "") -> str:
+def tool_body_xml(name, prefix: str = "") -> str:
     """Geoms of tool ``name`` in the tool frame, to go inside the arm's ``tool_mount`` body.
 
     Visual geoms ``{prefix}tool_vis<i>`` (group 2, no contacts) draw the CAD primitives;
@@ -248,8 +294,9 @@ def tool_body_xml(name: str, prefix: str = "") -> str:
     spec = tool_spec(name)
     rgba = _fmt(spec.rgba)
     rows = [f'<site name="{prefix}tool_site" pos="0 0 0" size="0.005" rgba="{rgba}"/>']
-    for i, p in enumerate(spec.parts):
-        rows.append(_geom_xml(p, f"{prefix}tool_vis{i}", rgba, 'contype="0" conaffinity="0" density="0" group="2"'))
+    vis = [(p, rgba) for p in spec.parts] + [(p, _fmt(c)) for p, c in spec.accents]
+    for i, (p, col) in enumerate(vis):
+        rows.append(_geom_xml(p, f"{prefix}tool_vis{i}", col, 'contype="0" conaffinity="0" density="0" group="2"'))
     mass = spec.mass / len(spec.collision)
     for i, p in enumerate(spec.collision):
         rows.append(_geom_xml(

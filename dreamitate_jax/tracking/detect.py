@@ -23,7 +23,11 @@ frame (the empty scene; in a generated video, the input image):
    rim pixel mixed with a grey or dark table loses it, so a deep-shaded face is told from a
    partly covered rim (for an achromatic tool, saturation < 0.25 -- hue is meaningless -- only
    value and low saturation are tested). The tool mask is then foreground AND colour (AND NOT
-   skin, unless the tool itself is skin-coloured).
+   skin, unless the tool itself is skin-coloured). A tool with parts of other colours (the
+   two-tone scooper's lining) is given as ``(K, 3)`` colours, its own first: the mask is the first
+   colour's; changed pixels of the others are the tool's *accent* -- unknown for the
+   silhouette (a bowl of the lining's colour, uncovered as the beans leave it, must not become
+   tool) but evidence for a colour check (:mod:`.track`'s ``color_select``).
 4. **Morphological clean-up** (opening then closing with elliptical kernels of diameter
    ``open_px`` / ``close_px``),
    **largest connected component**, plus any other component at least ``keep_frac`` of its area
@@ -31,7 +35,7 @@ frame (the empty scene; in a generated video, the input image):
 
 Outputs a :class:`Detection` with the tool mask, an *ignore* mask (foreground that is not tool:
 the hand and other moving things -- unknown for render-and-compare, neither tool nor
-background), the tool's box and a found flag. The tool's own rim -- changed pixels within
+background; accent pixels are in it too), the accent mask, the tool's box and a found flag. The tool's own rim -- changed pixels within
 ``rim_px`` of the mask that fail the pixel test (covered by less than about half) -- is
 background, not unknown: unknown pixels around the mask let the fitted silhouette grow for free
 (at 192x112 the tracked pusher sat ~2 mm closer to the cameras than the truth).
@@ -47,7 +51,7 @@ import cv2
 import numpy as np
 
 __all__ = ["DetectConfig", "Detection", "skin_mask", "color_mask", "foreground_mask", "detect_tool",
-           "detect_video"]
+           "detect_video", "tool_colours"]
 
 
 @dataclass(frozen=True)
@@ -76,12 +80,14 @@ class Detection(NamedTuple):
     """``mask (H, W) bool`` tool pixels; ``ignore (H, W) bool`` non-tool foreground (hand etc.);
     ``bbox (4,) float32 = (u0, v0, u1, v1)`` of the mask in the camera convention's continuous
     coordinates (pixel ``c`` spans ``[c - 0.5, c + 0.5]``); ``found`` whether a tool blob of at
-    least ``min_area`` pixels was seen."""
+    least ``min_area`` pixels was seen; ``accent (H, W) bool`` pixels of the tool's other colours
+    (a subset of ``ignore``; all False for a one-colour tool)."""
 
     mask: np.ndarray
     ignore: np.ndarray
     bbox: np.ndarray
     found: bool
+    accent: np.ndarray
 
 
 def _check_image(img, name: str) -> np.ndarray:
@@ -105,14 +111,17 @@ def _rgb_to_hsv01(rgb) -> np.ndarray:
     return hsv.reshape(np.shape(rgb)[:-1] + (3,))
 
 
-def _tool_rgb255(tool_rgb) -> np.ndarray:
-    """``(3,) float64`` in 0..255 of a colour given in 0..255 or as floats in [0, 1]."""
-    c = np.asarray(tool_rgb, np.float64).reshape(3)
+def tool_colours(tool_rgb) -> np.ndarray:
+    """``(K, 3) float64`` in 0..255 of a tool's colour ``(3,)`` or colours ``(K, 3)`` (a tool with
+    accents: the two-tone scooper's lining), given in 0..255 or all as floats in [0, 1]."""
+    c = np.asarray(tool_rgb, np.float64)
+    if c.ndim == 1:
+        c = c[None]
+    if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0:
+        raise ValueError(f"tool_rgb: expected an RGB triple or (K, 3) colours, got shape {np.shape(tool_rgb)}")
+    if not np.all(np.isfinite(c)) or c.min() < 0 or c.max() > 255:
+        raise ValueError(f"tool_rgb: colours must be finite, in 0..255 or [0, 1]; got {c.tolist()}")
     return c * 255.0 if c.max() <= 1.0 else c
-
-
-def _tool_hsv(tool_rgb) -> np.ndarray:
-    return _rgb_to_hsv01(_tool_rgb255(tool_rgb).astype(np.float32))
 
 
 def _hue_sat_match(hsv, tool_hsv, cfg: DetectConfig) -> np.ndarray:
@@ -125,20 +134,24 @@ def _hue_sat_match(hsv, tool_hsv, cfg: DetectConfig) -> np.ndarray:
     return (dh <= cfg.hue_tol) & (np.abs(s - ts) <= cfg.sat_tol) & (s >= 0.15)
 
 
-def color_mask(img, tool_rgb: Sequence[float], cfg: DetectConfig = DetectConfig(), hsv=None) -> np.ndarray:
-    """``(H, W) bool`` pixels whose HSV colour is near ``tool_rgb`` (0..255 or floats in [0, 1]);
-    ``hsv``: the image's :func:`_rgb_to_hsv01`, when the caller has it already."""
+def color_mask(img, tool_rgb, cfg: DetectConfig = DetectConfig(), hsv=None) -> np.ndarray:
+    """``(H, W) bool`` pixels whose HSV colour is near ``tool_rgb`` -- one colour ``(3,)`` or any
+    of several ``(K, 3)`` (0..255 or floats in [0, 1]); ``hsv``: the image's
+    :func:`_rgb_to_hsv01`, when the caller has it already."""
     img = _check_image(img, "color_mask image")
-    th, ts, tv = _tool_hsv(tool_rgb)
     hsv = _rgb_to_hsv01(img) if hsv is None else hsv
     s, v = hsv[..., 1], hsv[..., 2]
-    if ts < 0.25:  # achromatic tool: hue undefined
-        return (np.abs(v - tv) <= cfg.val_tol) & (s <= max(0.25, ts + 0.15))
-    lo = tv - cfg.val_tol if cfg.shade_frac is None else min(tv - cfg.val_tol, cfg.shade_frac * tv)
-    hs = _hue_sat_match(hsv, (th, ts, tv), cfg)
-    out = hs & (v >= lo) & (v <= tv + cfg.val_tol)
-    if cfg.deep_shade_frac is not None:
-        out |= hs & (v >= cfg.deep_shade_frac * tv) & (v < lo) & (s >= ts - cfg.deep_shade_sat_tol)
+    out = np.zeros(img.shape[:2], bool)
+    for c in tool_colours(tool_rgb):
+        th, ts, tv = _rgb_to_hsv01(c.astype(np.float32))
+        if ts < 0.25:  # achromatic colour: hue undefined
+            out |= (np.abs(v - tv) <= cfg.val_tol) & (s <= max(0.25, ts + 0.15))
+            continue
+        lo = tv - cfg.val_tol if cfg.shade_frac is None else min(tv - cfg.val_tol, cfg.shade_frac * tv)
+        hs = _hue_sat_match(hsv, (th, ts, tv), cfg)
+        out |= hs & (v >= lo) & (v <= tv + cfg.val_tol)
+        if cfg.deep_shade_frac is not None:
+            out |= hs & (v >= cfg.deep_shade_frac * tv) & (v < lo) & (s >= ts - cfg.deep_shade_sat_tol)
     return out
 
 
@@ -184,10 +197,13 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     if background is not None:
         skin &= fg  # only moving skin is a hand (wooden tables are skin-coloured too)
     hsv = None
-    if tool_rgb is not None:
-        thsv = _tool_hsv(tool_rgb)
+    colours = None if tool_rgb is None else tool_colours(tool_rgb)
+    if colours is not None:
         hsv = _rgb_to_hsv01(img)
-        if thsv[1] >= 0.25:
+        for c in colours:
+            thsv = _rgb_to_hsv01(c.astype(np.float32))
+            if thsv[1] < 0.25:
+                continue
             # the shaded faces of a warm-coloured tool (a yellow one's darker faces) fall inside the
             # YCrCb skin box; a pixel with the tool's hue and saturation is tool, not hand (a 192x112
             # render of the yellow pusher lost its paddle and shaft to the skin mask otherwise)
@@ -198,10 +214,10 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     if cfg.skin_dilate > 0:
         skin = cv2.dilate(skin.astype(np.uint8), _kernel(cfg.skin_dilate)) > 0
     remove_skin = True
-    if tool_rgb is not None:
-        c8 = np.clip(_tool_rgb255(tool_rgb), 0, 255).astype(np.uint8).reshape(1, 1, 3)
-        remove_skin = not bool(skin_mask(c8, cfg)[0, 0])
-        cand &= color_mask(img, tool_rgb, cfg, hsv)
+    if colours is not None:
+        c8 = np.clip(np.round(colours[:1]), 0, 255).astype(np.uint8).reshape(1, 1, 3)
+        remove_skin = not bool(skin_mask(c8, cfg)[0, 0])  # a skin-coloured tool: keep skin
+        cand &= color_mask(img, colours[0], cfg, hsv)
     if remove_skin:
         cand &= ~skin
     m = cand.astype(np.uint8)
@@ -230,6 +246,13 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
         mask = lut[labels]
     m8 = mask.view(np.uint8)
     found = cv2.countNonZero(m8) >= cfg.min_area
+    accent = np.zeros((H, W), bool)
+    if colours is not None and len(colours) > 1:
+        accent = color_mask(img, colours[1:], cfg, hsv) & ~mask
+        if background is not None:
+            accent &= fg
+        if remove_skin:
+            accent &= ~skin
     if background is not None:
         ignore = fg & ~mask
         if cfg.rim_px > 0 and found:
@@ -237,23 +260,25 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
             # pixel test (partly covered: mixed with the table) -- is background, not unknown: left
             # unknown, it let the fitted silhouette grow outwards for free
             rim = (cv2.dilate(m8, np.ones((2 * cfg.rim_px + 1,) * 2, np.uint8)) > 0) & ~mask & ~pixel_test
-            ignore &= ~(rim & ~skin) if remove_skin else ~rim
+            ignore &= ~(rim & ~skin & ~accent) if remove_skin else ~(rim & ~accent)
     else:
         ignore = skin & ~mask if remove_skin else np.zeros((H, W), bool)
     if remove_skin:
         ignore |= skin & ~mask  # the hand occludes: unknown, not background
+    ignore |= accent
     if found:
         x, y, w, h = cv2.boundingRect(m8)  # of the nonzero pixels
         bbox = np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
     else:
         bbox = np.array([W / 2 - 0.5, H / 2 - 0.5, W / 2 + 0.5, H / 2 + 0.5], np.float32)
-    return Detection(mask=mask, ignore=ignore, bbox=bbox, found=found)
+    return Detection(mask=mask, ignore=ignore, bbox=bbox, found=found, accent=accent)
 
 
 def detect_video(frames, background=None, tool_rgb=None, cfg: DetectConfig = DetectConfig(),
                  workers: Optional[int] = None):
     """:func:`detect_tool` on every frame of ``frames (T, H, W, 3) uint8``; ``background`` defaults
-    to ``frames[0]``. Returns stacked ``(mask (T,H,W), ignore (T,H,W), bbox (T,4), found (T,))``.
+    to ``frames[0]``. Returns a :class:`Detection` of the frames' stacked ``mask (T,H,W), ignore
+    (T,H,W), bbox (T,4), found (T,), accent (T,H,W)``.
     Frames are detected on ``workers`` threads (default: up to 8, one per core; OpenCV and most
     of numpy release the GIL); the result does not depend on it."""
     frames = np.asarray(frames)
@@ -267,5 +292,4 @@ def detect_video(frames, background=None, tool_rgb=None, cfg: DetectConfig = Det
             dets = list(ex.map(lambda f: detect_tool(f, background, tool_rgb, cfg), frames))
     else:
         dets = [detect_tool(f, background, tool_rgb, cfg) for f in frames]
-    return (np.stack([d.mask for d in dets]), np.stack([d.ignore for d in dets]),
-            np.stack([d.bbox for d in dets]), np.array([d.found for d in dets]))
+    return Detection(*(np.stack([d[i] for d in dets]) for i in range(len(Detection._fields))))

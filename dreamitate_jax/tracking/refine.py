@@ -2,12 +2,15 @@
 
 Observation of one view (:class:`ViewObs`): the tool mask, a validity mask (0 on the hand and
 other non-tool foreground: unknown pixels do not vote), the image's chromaticity
-``rgb / (r + g + b)`` (shading-invariant colour), the detected box and the intrinsics.
+``rgb / (r + g + b)`` (shading-invariant colour), the pixels whose colour is evidence (the
+tool's and its accent's: a part of another colour, unknown for the silhouette), the detected
+box and the intrinsics.
 
 * **Residuals** on a fixed-size crop (static shapes): ``valid * (sil - mask)`` (soft silhouette
   vs the mask resampled into the crop), plus, with ``color_weight > 0``,
-  ``sqrt(color_weight) * valid * mask * (render_chroma - sil * obs_chroma)`` from the per-face
-  colours (what separates the ends of a two-coloured tool whose silhouette is ambiguous).
+  ``sqrt(color_weight) * cmask * (render_chroma - sil * obs_chroma)`` from the per-face colours
+  made chromaticities (what separates the ends of a two-coloured tool whose silhouette is
+  ambiguous); :func:`color_cost` is its mean over the rendered evidence pixels.
 * **Levenberg-Marquardt** on a 6-vector increment ``(rho, phi)``: ``R <- exp(phi) R``,
   ``t <- t + rho`` (rotation about the tool origin, camera axes). The Jacobian comes from one
   ``jax.linearize`` and six JVPs (forward mode: 6 parameters, thousands of residuals); Marquardt
@@ -40,6 +43,8 @@ __all__ = [
     "init_translation",
     "apply_increment",
     "make_view_obs",
+    "chroma_mesh",
+    "color_cost",
     "crop_obs",
     "residuals",
     "iou_score",
@@ -94,7 +99,8 @@ class RefineConfig:
 
 class ViewObs(NamedTuple):
     """One view's observation: ``mask (H, W)``, ``valid (H, W)`` floats in [0, 1],
-    ``chroma (H, W, 3)``, ``bbox (4,)``, ``found ()`` bool, ``cam (4,) = (fx, fy, cx, cy)``."""
+    ``chroma (H, W, 3)``, ``bbox (4,)``, ``found ()`` bool, ``cam (4,) = (fx, fy, cx, cy)``,
+    ``cmask (H, W)`` in [0, 1]: the pixels whose colour is evidence (the mask and the accent)."""
 
     mask: jnp.ndarray
     valid: jnp.ndarray
@@ -102,28 +108,34 @@ class ViewObs(NamedTuple):
     bbox: jnp.ndarray
     found: jnp.ndarray
     cam: jnp.ndarray
+    cmask: jnp.ndarray
 
 
 class CropObs(NamedTuple):
-    """A :class:`ViewObs` resampled into a crop: ``mask, valid (S, S)``, ``chroma (S, S, 3)``."""
+    """A :class:`ViewObs` resampled into a crop: ``mask, valid (S, S)``, ``chroma (S, S, 3)``,
+    ``cmask (S, S)`` (zeros when cropped without colour)."""
 
     crop: Crop
     mask: jnp.ndarray
     valid: jnp.ndarray
     chroma: jnp.ndarray
+    cmask: jnp.ndarray
 
 
-def make_view_obs(mask, ignore, image, bbox, found, cam) -> ViewObs:
+def make_view_obs(mask, ignore, image, bbox, found, cam, accent=None) -> ViewObs:
     """Build a :class:`ViewObs` from a detection (``mask, ignore (..., H, W)`` bool,
-    ``image (..., H, W, 3)`` uint8 RGB, ``bbox (..., 4)``, ``found (...)``, ``cam (..., 4)``)."""
+    ``image (..., H, W, 3)`` uint8 RGB, ``bbox (..., 4)``, ``found (...)``, ``cam (..., 4)``,
+    ``accent (..., H, W)`` bool or None: pixels of the tool's other colours)."""
     # sent as they are (uint8 images, bool masks: a quarter of the bytes of float32) and converted
     # on the device in one jitted program; converting on the host took ~0.8 s for a 24-frame
     # stereo clip at 768x448 on a 2-core CPU
-    return _view_obs_on_device(*(jnp.asarray(x) for x in (mask, ignore, image, bbox, found, cam)))
+    if accent is None:
+        accent = np.zeros(np.shape(mask), bool)
+    return _view_obs_on_device(*(jnp.asarray(x) for x in (mask, ignore, image, bbox, found, cam, accent)))
 
 
 @jax.jit
-def _view_obs_on_device(mask, ignore, image, bbox, found, cam) -> ViewObs:
+def _view_obs_on_device(mask, ignore, image, bbox, found, cam, accent) -> ViewObs:
     img = image.astype(jnp.float32)
     total = img[..., 0] + img[..., 1] + img[..., 2]
     return ViewObs(
@@ -133,6 +145,7 @@ def _view_obs_on_device(mask, ignore, image, bbox, found, cam) -> ViewObs:
         bbox=bbox.astype(jnp.float32),
         found=found.astype(bool),
         cam=cam.astype(jnp.float32),
+        cmask=(mask | accent).astype(jnp.float32),
     )
 
 
@@ -187,8 +200,11 @@ def init_translation(R, mesh: Mesh, cam, bbox, n_iter: int = 3):
 def crop_obs(obs: ViewObs, crop: Crop, size: int, with_color: bool) -> CropObs:
     mask = crop_image(obs.mask, crop, size)
     valid = crop_image(obs.valid, crop, size, cval=1.0)
-    chroma = crop_image(obs.chroma, crop, size) if with_color else jnp.zeros((size, size, 3))
-    return CropObs(crop=crop, mask=mask, valid=valid, chroma=chroma)
+    if with_color:
+        chroma, cmask = crop_image(obs.chroma, crop, size), crop_image(obs.cmask, crop, size)
+    else:
+        chroma, cmask = jnp.zeros((size, size, 3)), jnp.zeros((size, size))
+    return CropObs(crop=crop, mask=mask, valid=valid, chroma=chroma, cmask=cmask)
 
 
 def _rcfg(cfg: RefineConfig, size: int, color: bool) -> RasterConfig:
@@ -196,7 +212,9 @@ def _rcfg(cfg: RefineConfig, size: int, color: bool) -> RasterConfig:
                         max_edges=cfg.max_contour_edges)
 
 
-def _chroma_mesh(mesh: Mesh) -> Mesh:
+def chroma_mesh(mesh: Mesh) -> Mesh:
+    """``mesh`` with its face colours made chromaticities ``rgb / (r + g + b)``: what a render
+    compares with the image's chromaticity (shading scales a face's RGB, not its chromaticity)."""
     c = mesh.face_colors
     return mesh._replace(face_colors=c / jnp.maximum(jnp.sum(c, -1, keepdims=True), 1e-3))
 
@@ -204,13 +222,23 @@ def _chroma_mesh(mesh: Mesh) -> Mesh:
 def residuals(T, mesh: Mesh, cam, co: CropObs, sigma, cfg: RefineConfig, size: int):
     """Residual vector ``(S*S,)`` (or ``(4*S*S,)`` with colour) of pose ``T`` against ``co``."""
     color = cfg.color_weight > 0
-    r = render(mesh, T, cam, co.crop, sigma, _rcfg(cfg, size, color))
+    r = render(chroma_mesh(mesh) if color else mesh, T, cam, co.crop, sigma, _rcfg(cfg, size, color))
     res = (co.valid * (r.sil - co.mask)).reshape(-1)
     if color:
-        w = (co.valid * co.mask)[..., None]
-        rc = jnp.sqrt(cfg.color_weight) * w * (r.rgb - r.sil[..., None] * co.chroma)
+        rc = jnp.sqrt(cfg.color_weight) * co.cmask[..., None] * (r.rgb - r.sil[..., None] * co.chroma)
         res = jnp.concatenate([res, rc.reshape(-1)])
     return res
+
+
+def color_cost(T, mesh_ch: Mesh, cam, co: CropObs, sigma, cfg: RefineConfig, size: int):
+    """``()`` how badly the colours of pose ``T`` fit: the squared difference between the rendered
+    chromaticity of ``mesh_ch`` (:func:`chroma_mesh`) and the image's, over the evidence pixels
+    ``co.cmask`` (cropped with colour), divided by the rendered coverage of those pixels. It
+    tells a two-coloured tool from its turned copy when both silhouettes fit about as well."""
+    r = render(mesh_ch, T, cam, co.crop, sigma, _rcfg(cfg, size, True))
+    w = co.cmask
+    e = jnp.sum(w[..., None] * (r.rgb - r.sil[..., None] * co.chroma) ** 2)
+    return e / jnp.maximum(jnp.sum(w * r.sil), 1e-3)
 
 
 def iou_score(T, mesh: Mesh, cam, co: CropObs, cfg: RefineConfig, size: int):

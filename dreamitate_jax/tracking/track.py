@@ -44,6 +44,8 @@ from .raster import contour_edge_count, crop_from_bbox
 from .refine import (
     RefineConfig,
     ViewObs,
+    chroma_mesh,
+    color_cost,
     crop_obs,
     estimate_pose,
     iou_score,
@@ -56,7 +58,7 @@ from .refine import (
 )
 
 __all__ = ["TrackConfig", "TrackResult", "track_stereo_video", "track_views", "detect_stereo", "track_inputs",
-           "select_smooth", "contour_edge_budget"]
+           "select_smooth", "contour_edge_budget", "candidate_color_costs"]
 
 
 @dataclass(frozen=True)
@@ -88,7 +90,13 @@ class TrackConfig:
     contour_edge_margin: where ``refine.max_contour_edges`` is None, :func:`track_inputs` sets it
     to this many times the most active contour edges either mesh shows over the rotation
     hypotheses (:func:`contour_edge_budget`): each render then measures distances to that many
-    edges instead of all (~2x faster at 200 faces). 0: all edges."""
+    edges instead of all (~2x faster at 200 faces). 0: all edges; color_select: if > 0, every
+    choice among candidates (the selections and the sweeps' comparisons) also charges this
+    weight times each candidate's colour cost summed over the views that found the tool
+    (:func:`refine.color_cost` at the fine size: rendered chromaticity against the image's, over
+    the tool's and its accent's pixels; :func:`candidate_color_costs`). A tool with parts of
+    another colour (the two-tone scooper's lining) seen small fits its silhouettes about as
+    well turned half a revolution about its axis; its colours tell which way round it is."""
 
     refine: RefineConfig = field(default_factory=RefineConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -106,6 +114,7 @@ class TrackConfig:
     axis_smoothing: float = 0.0
     sweeps: int = 0
     contour_edge_margin: float = 2.0
+    color_select: float = 0.0
 
 
 class TrackResult(NamedTuple):
@@ -270,10 +279,30 @@ def _fit(T, iou, found):
     return jnp.where(jnp.all(jnp.isfinite(T), (-1, -2)), u, -1e3)
 
 
-def _select(T_c, iou_c, found):
+def candidate_color_costs(T_c, mesh_ch: Mesh, o1: ViewObs, o2: ViewObs, T_c2_c1, cfg: TrackConfig):
+    """``(C,)`` colour costs of one frame's candidates ``T_c (C, 4, 4)`` (camera 1):
+    :func:`refine.color_cost` at the fine size and the joint schedule's last softness, summed
+    over the views that found the tool; 1e3 where it is not finite. ``mesh_ch``: the fine mesh
+    with chromaticity colours (:func:`refine.chroma_mesh`). Candidates are rendered one at a
+    time (``lax.map``): a colour render holds every crop pixel against every face."""
+    rc = cfg.refine
+    S = rc.fine_size
+    sigma = float(cfg.joint_sigma[-1])
+
+    def view(T, o):
+        co = crop_obs(o, view_crop(o, T, mesh_ch, S, rc.crop_margin), S, True)
+        return jnp.where(o.found, color_cost(T, mesh_ch, o.cam, co, sigma, rc, S), 0.0)
+
+    out = jax.lax.map(lambda T: view(T, o1) + view(T_c2_c1 @ T, o2), T_c)
+    return jnp.where(jnp.isfinite(out), out, 1e3)
+
+
+def _select(T_c, iou_c, found, penalty=None):
     """Per frame, the candidate ``(T, C, 4, 4)`` with the highest IoU ``(T, C, 2)`` summed over
-    the views that found the tool (a non-finite candidate never); returns ``(T (T, 4, 4), iou (T, 2))``."""
-    best = jnp.argmax(_fit(T_c, iou_c, found[:, None, :]), -1)
+    the views that found the tool, less ``penalty (T, C)`` if given (a non-finite candidate
+    never); returns ``(T (T, 4, 4), iou (T, 2))``."""
+    u = _fit(T_c, iou_c, found[:, None, :])
+    best = jnp.argmax(u if penalty is None else u - penalty, -1)
     return (jnp.take_along_axis(T_c, best[:, None, None, None], 1)[:, 0],
             jnp.take_along_axis(iou_c, best[:, None, None], 1)[:, 0])
 
@@ -285,7 +314,7 @@ def _flips_about_centre(centre) -> jnp.ndarray:
     return jax.vmap(lambda R: geo.make_pose(R, c - R @ c))(Rs)
 
 
-def select_smooth(T_c, iou_c, found, weight: float):
+def select_smooth(T_c, iou_c, found, weight: float, penalty=None):
     """Candidates chosen jointly over the clip by dynamic programming (Viterbi).
 
     ``T_c (T, C, 4, 4)`` candidate poses, ``iou_c (T, C, 2)`` their IoUs, ``found (T, 2)``.
@@ -294,9 +323,12 @@ def select_smooth(T_c, iou_c, found, weight: float):
     that axis, which symmetric tools make ambiguous, cost nothing). Links into or out of a frame
     with no detection in either view cost nothing (nothing is known there); a non-finite
     candidate is never chosen where a finite one exists. Returns ``(T (T, 4, 4), iou (T, 2))``
-    like :func:`_select`; with ``weight = 0`` the same choice."""
+    like :func:`_select`; with ``weight = 0`` the same choice. ``penalty (T, C)``: subtracted
+    from ``u`` (the colour costs of ``TrackConfig.color_select``)."""
     finite = jnp.all(jnp.isfinite(T_c), (-1, -2))
     u = _fit(T_c, iou_c, found[:, None, :])  # (T, C)
+    if penalty is not None:
+        u = u - penalty
     z = jnp.where(finite[..., None], T_c[..., :3, 2], 0.0)
     z = z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-9)
     cos = jnp.clip(jnp.einsum("tik,tjk->tij", z[:-1], z[1:]), -1.0, 1.0)  # (T-1, C, C)
@@ -324,7 +356,7 @@ def select_smooth(T_c, iou_c, found, weight: float):
 
 
 def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, box, box_ok, T_c2_c1, cfg: TrackConfig,
-           reverse=False):
+           reverse=False, mesh_ch=None):
     """One sequential pass through the clip (backwards if ``reverse``).
 
     At each frame, the pose kept at the frame before is moved by how far the stereo box centre
@@ -333,12 +365,16 @@ def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, box, box_o
     selection ``T_s (T, 4, 4)`` (IoUs ``iou_s (T, 2)``) if it scores better: summed IoU less
     ``axis_smoothing`` x the z-axis turn from the frame before / pi. A pose found anywhere thus
     reaches every frame, not only the neighbours (across frames without the tool too). Returns
-    the propagated poses and their IoUs ``(T, 4, 4), (T, 2)``: candidates for the final selection."""
+    the propagated poses and their IoUs ``(T, 4, 4), (T, 2)``: candidates for the final selection.
+    With ``cfg.color_select``, both poses' colour costs (``mesh_ch``) are charged too."""
     seen = jnp.any(found, -1)
 
-    def gain(T, iou, f, T_prev, link):
+    def gain(T, iou, f, T_prev, link, a, b):
         cos = jnp.clip(jnp.dot(T[:3, 2], T_prev[:3, 2]), -1.0, 1.0)
-        return _fit(T, iou, f) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
+        g = _fit(T, iou, f) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
+        if cfg.color_select > 0:
+            g = g - cfg.color_select * candidate_color_costs(T[None], mesh_ch, a, b, T_c2_c1, cfg)[0]
+        return g
 
     def step(carry, xs):
         T_prev, has_prev, b_prev, ok_prev = carry  # the pose kept at the last frame that saw the tool
@@ -348,7 +384,7 @@ def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, box, box_o
         T_start = T_prev.at[:3, 3].add(shift)
         T_p, iou_p = _joint_refine(T_start, mesh_f, a, b, T_c2_c1, cfg)
         link = has_prev.astype(jnp.float32)
-        take = gain(T_p, iou_p, f, T_prev, link) > gain(T_k, iou_k, f, T_prev, link)
+        take = gain(T_p, iou_p, f, T_prev, link, a, b) > gain(T_k, iou_k, f, T_prev, link, a, b)
         T_keep = jnp.where(take, T_p, T_k)
         # a frame without the tool in either view passes the last pose on unchanged
         carry = (jnp.where(seen_t, T_keep, T_prev), has_prev | seen_t, jnp.where(seen_t, b_t, b_prev),
@@ -387,9 +423,20 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
                          in_axes=(0, None, 0, 0, None, None))
         T_c, iou_c = joint(cands, mesh_f, o1, o2, T_c2_c1, cfg)  # (T, C, 4, 4), (T, C, 2)
         if cfg.axis_smoothing > 0:
-            select = partial(select_smooth, found=found, weight=cfg.axis_smoothing)
+            choose = partial(select_smooth, found=found, weight=cfg.axis_smoothing)
         else:
-            select = partial(_select, found=found)
+            choose = partial(_select, found=found)
+        mesh_ch = chroma_mesh(mesh_f)
+        colour = jax.vmap(candidate_color_costs, in_axes=(0, None, 0, 0, None, None))
+        pens = []  # the candidates' colour costs, (T, C) in pieces as candidates are added
+
+        def select(T_c, iou_c):
+            if cfg.color_select <= 0:
+                return choose(T_c, iou_c)
+            done = sum(p.shape[1] for p in pens)
+            if done < T_c.shape[1]:
+                pens.append(colour(T_c[:, done:], mesh_ch, o1, o2, T_c2_c1, cfg))
+            return choose(T_c, iou_c, penalty=cfg.color_select * jnp.concatenate(pens, 1))
         extra = []
         if cfg.axis_turns_deg:
             extra.append(jnp.asarray(_turns_about_z(cfg.axis_turns_deg)))  # (A, 4, 4)
@@ -408,7 +455,7 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
             box, box_ok = jax.vmap(_box_centre, in_axes=(0, 0, None))(o1, o2, T_c1_c2)
         for k in range(cfg.sweeps):
             T_n, iou_n = _sweep(*select(T_c, iou_c), mesh_f, o1, o2, found, box, box_ok, T_c2_c1, cfg,
-                                reverse=k % 2 == 1)
+                                reverse=k % 2 == 1, mesh_ch=mesh_ch)
             T_c, iou_c = jnp.concatenate([T_c, T_n[:, None]], 1), jnp.concatenate([iou_c, iou_n[:, None]], 1)
         T_fused, ious = select(T_c, iou_c)
     elif cfg.fusion == "midpoint":
@@ -508,12 +555,13 @@ def track_inputs(frames1, frames2, rig, mesh: Mesh, tool_rgb=None, cfg: TrackCon
     cams = [np.array([c.fx, c.fy, c.cx, c.cy], np.float32) for c in (rig.cam1, rig.cam2)]
     T_len = f1.shape[0]
     obs = make_view_obs(
-        mask=np.stack([d[0] for d in dets]),
-        ignore=np.stack([d[1] for d in dets]),
+        mask=np.stack([d.mask for d in dets]),
+        ignore=np.stack([d.ignore for d in dets]),
         image=np.stack([f1, f2]),
-        bbox=np.stack([d[2] for d in dets]),
-        found=np.stack([d[3] for d in dets]),
+        bbox=np.stack([d.bbox for d in dets]),
+        found=np.stack([d.found for d in dets]),
         cam=np.stack([np.broadcast_to(c, (T_len, 4)) for c in cams]),
+        accent=np.stack([d.accent for d in dets]),
     )
     rotations = jnp.asarray(super_fibonacci_rotations(cfg.refine.n_hypotheses))
     if cfg.refine.max_contour_edges is None and cfg.contour_edge_margin > 0:

@@ -78,3 +78,37 @@ def test_tool_mounts_at_flange(name):
 def test_unknown_tool():
     with pytest.raises(ValueError, match="tool name"):
         tools.tool_spec("hammer")
+
+
+def test_two_tone_scooper_colours_read_back_face_by_face(tmp_path):
+    """The two-tone scooper's accent (its cup's blue lining) is carried by the CAD mesh as
+    per-face colours: its OBJ, exported and read back with ``load_mesh``, has the generator's
+    colour on every face (matched by face centre), the lining's faces lie on the accent boxes
+    (the cup's inside, its opening towards +x), and its MJCF body renders them as visual geoms
+    of the lining colour. The default scooper has no accent."""
+    from scipy.spatial import cKDTree
+
+    from dreamitate_jax.tracking.mesh import load_mesh, to_numpy
+
+    assert not tools.tool_spec("scooper").accents
+    spec = tools.two_tone_scooper()
+    assert spec.accents and all(a == tools.SCOOPER_LINING for _, a in spec.accents)
+    assert spec.parts == tools.tool_spec("scooper").parts
+    ref = tools.tool_mesh(spec)
+    assert ref.is_watertight
+    obj = [p for p in tools.export_tool_meshes(tmp_path, names=[spec]) if p.suffix == ".obj"][0]
+    assert obj.name == "scooper_two_tone.obj"
+    v, f, c = to_numpy(load_mesh(obj, "m"))
+    d, idx = cKDTree(ref.triangles_center).query(v[f].mean(1))
+    assert d.max() < 1e-6 and len(f) == len(ref.faces)
+    np.testing.assert_allclose(c, np.asarray(ref.visual.face_colors)[idx, :3] / 255.0, atol=1e-6)
+    blue = np.all(np.abs(c - np.asarray(tools.SCOOPER_LINING[:3])) < 0.01, -1)
+    assert 0 < blue.sum() < len(f) // 2
+    on_accent = np.zeros(len(f), bool)
+    for (_, ctr, h), _ in spec.accents:
+        on_accent |= np.all(np.abs(v[f].mean(1) - ctr) <= np.asarray(h) + 1e-6, -1)
+    np.testing.assert_array_equal(blue, on_accent)
+    xml = tools.tool_body_xml(spec)
+    m = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody><body>{xml}</body></worldbody></mujoco>")
+    rgba = np.asarray(m.geom_rgba)
+    assert np.sum(np.all(np.abs(rgba - np.asarray(tools.SCOOPER_LINING)) < 1e-3, -1)) == len(spec.accents)

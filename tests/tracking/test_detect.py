@@ -75,9 +75,42 @@ def test_color_segmentation():
     assert _iou(d2.mask & ~band, tool & ~band) > 0.95 and d2.mask[95, 175] == 0 and d2.ignore[95, 175]
 
 
+def test_a_tool_of_two_colours():
+    """A tool with an accent (the scooper's lining), given as (K, 3) colours with its own first:
+    the mask is the first colour's part; the accent's pixels are ``accent`` and unknown
+    (``ignore``), never tool -- so is a new object of the accent's colour (a bowl the beans
+    uncover); a distractor of neither colour is unknown but not accent; ``color_mask`` of
+    several colours is the union of each one's; bad colour arrays are refused."""
+    img, bg, tool, hand = _scene()
+    ACCENT = (40, 190, 60)
+    accent = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(accent, [np.array([[120, 36], [150, 30], [156, 46], [126, 52]], np.int32)], 1)
+    accent = accent.astype(bool) & tool
+    img[accent] = ACCENT  # green on the blue tool's end
+    cv2.rectangle(img, (160, 80), (190, 110), (200, 40, 160), -1)  # a distractor of neither colour
+    cv2.rectangle(img, (10, 90), (30, 110), ACCENT, -1)  # a new object of the accent's colour
+    both = np.array([TOOL_RGB, ACCENT])
+    cm = color_mask(img, both)
+    np.testing.assert_array_equal(cm, color_mask(img, TOOL_RGB) | color_mask(img, both[1]))
+    band = cv2.dilate(hand.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    d = detect_tool(img, bg, tool_rgb=both / 255.0)  # floats in [0, 1] as well
+    one = detect_tool(img, bg, tool_rgb=TOOL_RGB)
+    np.testing.assert_array_equal(d.mask, one.mask)  # the silhouette is the first colour's
+    assert d.found and _iou(d.mask & ~band, tool & ~accent & ~band) > 0.9 and d.mask[accent].mean() < 0.05
+    core = cv2.erode(accent.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert d.accent[core].all() and (d.ignore | ~d.accent).all()  # accent pixels are unknown
+    assert d.accent[95:106, 15:26].all() and not d.mask[90:111, 10:31].any()  # the new object
+    assert d.ignore[95, 175] and not d.accent[95, 175]
+    assert not one.accent.any()
+    for bad in ([[1, 2]], np.zeros((0, 3)), [[300, 0, 0]], [[np.nan, 0, 0]]):
+        with pytest.raises(ValueError, match="tool_rgb"):
+            color_mask(img, bad)
+
+
 def test_empty_scene_and_bad_input():
     img, bg, _, _ = _scene()
-    masks, ignore, boxes, found = detect_video(np.stack([bg, img, bg]))
+    masks, ignore, boxes, found, accent = detect_video(np.stack([bg, img, bg]))
+    assert not accent.any()
     assert found.tolist() == [False, True, False]
     assert masks[0].sum() == 0
     with pytest.raises(ValueError, match="uint8"):

@@ -3,6 +3,7 @@
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -242,3 +243,82 @@ def test_contour_edge_budget_covers_the_tools_seen_anywhere(tool):
     count = jax.jit(lambda m: jnp.max(jax.vmap(lambda T: contour_edge_count(m, T, K))(Ts)))
     worst = max(int(count(m)) for m in meshes)
     assert worst <= k < max(int(m.edge_faces.shape[0]) for m in meshes) // 2, (worst, k)
+
+
+def _mujoco_views(tool, rig, T_world_tool):
+    """MuJoCo's renders (camera 1, camera 2) of ``tool``'s MJCF body (primitives, the lining as
+    visual geoms: independent of the CAD mesh and of our rasteriser) at ``T_world_tool`` over a
+    dark table, and the empty scene's."""
+    import mujoco
+    from scipy.spatial.transform import Rotation
+
+    from dreamitate_jax.sim.render import Renderer, camera_xml, visual_xml
+    from dreamitate_jax.sim.tools import tool_body_xml
+
+    xml = f"""<mujoco>{visual_xml(rig.cam1.width, rig.cam1.height)}<worldbody>
+      <light pos="0.2 -0.4 1.6" dir="-0.1 0.25 -1" diffuse="0.7 0.7 0.7"/>
+      <geom type="plane" size="0.8 0.8 0.01" rgba="0.05 0.05 0.05 1"/>{camera_xml(rig)}
+      <body name="tool" mocap="true" pos="0 0 -1">{tool_body_xml(tool)}</body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    out = []
+    with Renderer(model, rig.cam1.width, rig.cam1.height) as r:
+        for T in (None, T_world_tool):
+            if T is not None:
+                data.mocap_pos[0] = T[:3, 3]
+                data.mocap_quat[0] = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+            mujoco.mj_forward(model, data)
+            out.append([r.render(data, c, depth=False, seg=False)["rgb"] for c in ("cam1", "cam2")])
+    return out[1], out[0]
+
+
+def test_colour_tells_the_two_tone_scooper_from_its_turned_copy(tmp_path):
+    """The two-tone scooper (its cup lined in blue) at the small models' size with the cup opening
+    towards camera 1, rendered by MuJoCo: turned half a revolution about the handle it fits the
+    silhouettes almost as well, but not the colours (the lining faces away). The candidates'
+    colour cost (``TrackConfig.color_select``) is far lower for the truth, the selection with it
+    picks the truth even when the turned copy is listed first with equal IoU (which the IoU
+    alone keeps), and so does the colour part of the LM residual (``RefineConfig.color_weight``)."""
+    from dataclasses import replace
+
+    from dreamitate_jax.policy import dreamitate as dp
+    from dreamitate_jax.sim import tools
+    from dreamitate_jax.tracking import refine as rf
+    from dreamitate_jax.tracking.mesh import load_mesh
+    from dreamitate_jax.tracking.track import _select, _turns_about_z, candidate_color_costs, track_inputs
+
+    Wm, Hm = 192, 112
+    rig = StereoRig.paper_default().crop_resize(Wm, Hm)
+    spec = tools.two_tone_scooper()
+    mesh = load_mesh([p for p in tools.export_tool_meshes(tmp_path, names=[spec]) if p.suffix == ".obj"][0], "m")
+    assert len(np.unique(np.asarray(mesh.face_colors), axis=0)) == 2  # green and the lining's blue
+    # camera 1: the handle (tool z) across the image, the cup's opening (tool +x) towards the camera
+    R = np.stack([[0.0, 0.35, -0.94], [1.0, 0.0, 0.0], [0.0, -0.94, -0.35]], 1)
+    R, r = np.linalg.qr(R)
+    R = R * np.sign(np.diag(r))
+    T1 = np.eye(4)
+    T1[:3, :3], T1[:3, 3] = R, [-0.02, 0.0, 0.62] - R @ np.array([0.0, 0.0, 0.12])
+    (f1, f2), (b1, b2) = _mujoco_views(spec, rig, np.asarray(rig.T_world_cam1, np.float64) @ T1)
+    cfg = dp.default_track_config(Wm, Hm, spec)
+    assert cfg.color_select > 0 and dp.default_track_config(Wm, Hm, "scooper").color_select == 0
+    _, mesh_f, obs, _, _, cfg = track_inputs(f1[None], f2[None], rig, mesh, dp.tool_rgb(spec), cfg, b1, b2)
+    o1, o2 = (jax.tree.map(lambda x: x[k, 0], obs) for k in (0, 1))
+    assert bool(o1.found) and bool(o2.found)
+    assert float(jnp.sum(o1.cmask - o1.mask)) > 20  # the lining is seen in camera 1, as accent
+    T_true = jnp.asarray(T1, jnp.float32)
+    T_turn = T_true @ jnp.asarray(_turns_about_z([180.0])[0])
+    cands = jnp.stack([T_turn, T_true])
+    T_c2_c1 = jnp.asarray(np.linalg.inv(np.asarray(rig.T_cam1_cam2, np.float64)), jnp.float32)
+    cost = np.asarray(candidate_color_costs(cands, rf.chroma_mesh(mesh_f), o1, o2, T_c2_c1, cfg))
+    print("colour costs (turned, true):", cost)
+    assert cost[1] < 0.5 * cost[0], cost
+    found = jnp.ones((1, 2), bool)
+    iou = jnp.full((1, 2, 2), 0.7)
+    assert np.allclose(_select(cands[None], iou, found)[0][0], T_turn)  # IoU alone: a tie, the first
+    picked = _select(cands[None], iou, found, penalty=cfg.color_select * jnp.asarray(cost)[None])[0][0]
+    np.testing.assert_allclose(picked, T_true)
+    rc = replace(cfg.refine, color_weight=1.0)
+    S = rc.fine_size
+    co = rf.crop_obs(o1, rf.view_crop(o1, T_true, mesh_f, S, rc.crop_margin), S, True)
+    col = [float(jnp.sum(rf.residuals(T, mesh_f, o1.cam, co, 0.5, rc, S)[S * S:] ** 2)) for T in (T_true, T_turn)]
+    assert col[0] < 0.5 * col[1], col
