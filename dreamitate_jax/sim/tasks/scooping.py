@@ -4,7 +4,9 @@ empty bowl.
 
 Bowls are static rings of ``BOWL_SEGMENTS`` wall boxes on a floor box (MJX-friendly: no
 cylinders, no meshes in contacts), with sizes and colours from disjoint train (17) / test (8)
-sets; particles ("beans") are ``N_PARTICLES`` spheres of r 7 mm in 8 train / 4 test colours;
+sets, their hues at least ``BOWL_HUE_MARGIN`` degrees from the scooper's colours (its green and
+its lining's blue: a bowl of the tool's colour in a shadow or uncovered by the beans became tool
+to the colour segmentation, experiments/RESULTS.md); particles ("beans") are ``N_PARTICLES`` spheres of r 7 mm in 8 train / 4 test colours;
 distractors: 1 per training scene, 5 per test scene (static primitives, disjoint sets).
 """
 
@@ -16,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamitate_jax.camera import StereoRig
-from dreamitate_jax.sim import scenes
+from dreamitate_jax.sim import scenes, tools
 from dreamitate_jax.sim.tasks.sweeping import TEST_DISTRACTORS, TRAIN_DISTRACTORS, _distractor_xml, _sample_points
 
 __all__ = ["N_PARTICLES", "PARTICLE_R", "BOWL_SEGMENTS", "TRAIN_BOWLS", "TEST_BOWLS", "TRAIN_COLOURS",
-           "TEST_COLOURS", "XARM_BASE", "BEAN_SOLREF", "make_scene", "in_bowl", "metric", "expert_trajectory",
+           "TEST_COLOURS", "BOWL_HUE_MARGIN", "XARM_BASE", "BEAN_SOLREF", "make_scene", "in_bowl", "metric", "expert_trajectory",
            "scoop_R", "scoop_pose", "plan_scoop", "bezier_path", "SCOOP_TIP_LOCAL", "ROUTES", "HEADING_RANGE",
            "heading_window", "roll_blend"]
 
@@ -35,11 +37,48 @@ BEAN_SOLREF = (0.004, 1.0)
 XARM_BASE = scenes.yaw_pose(0.0, 0.42, 0.0, -math.pi / 2)
 
 
+BOWL_HUE_MARGIN = 35.0
+
+
+def _tool_hues() -> list:
+    """Hues (degrees) of the scooper's colours (its own and its accents')."""
+    import colorsys
+
+    spec = tools.tool_spec("scooper")
+    return [360.0 * colorsys.rgb_to_hsv(*c[:3])[0] for c in [spec.rgba] + [a for _, a in spec.accents]]
+
+
+def _free_arcs(avoid, margin):
+    """The hue circle (as fractions in [0, 1)) less ``margin`` degrees either side of each hue of
+    ``avoid``: a list of ``(start, end)`` arcs, ``end`` may pass 1 (wrapping)."""
+    bad = sorted(((h - margin) % 360.0, (h - margin) % 360.0 + 2 * margin) for h in avoid)
+    merged = []
+    for a, b in bad:
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    if len(merged) > 1 and merged[-1][1] - 360.0 >= merged[0][0]:  # the last band wraps into the first
+        merged[0][0] = merged[-1][0] - 360.0
+        merged[0][1] = max(merged[0][1], merged[-1][1] - 360.0)
+        merged.pop()
+    arcs = [(merged[i][1], merged[(i + 1) % len(merged)][0] + (360.0 if i == len(merged) - 1 else 0.0))
+            for i in range(len(merged))]
+    return [(a / 360.0, b / 360.0) for a, b in arcs]
+
+
 def _bowl_set(n, r_lo, r_hi, h_lo, h_hi, hue0, seed):
     g = np.random.default_rng(seed)
+    arcs = _free_arcs(_tool_hues(), BOWL_HUE_MARGIN)
+    total = sum(b - a for a, b in arcs)
     out = []
     for i in range(n):
-        hue = (hue0 + i / n) % 1.0
+        u = ((hue0 + i / n) % 1.0) * total  # spread evenly over the free arcs
+        for a, b in arcs:
+            if u < b - a:
+                break
+            u -= b - a
+        hue = (a + u) % 1.0
         rgb = np.clip(np.abs(((hue * 6 + np.array([0, 4, 2])) % 6) - 3) - 1, 0, 1) * 0.7 + 0.2
         out.append((float(g.uniform(r_lo, r_hi)), float(g.uniform(h_lo, h_hi)), tuple(float(c) for c in rgb)))
     return tuple(out)
