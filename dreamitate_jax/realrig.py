@@ -253,13 +253,9 @@ def track_video(video: str, rig_path: str, mesh_path: str, units: str, out: str,
     if config is None:
         from .policy.dreamitate import default_track_config
 
-        config = default_track_config(f1.shape[2], f1.shape[1], symmetry=symmetry)
-        if tool_rgb is not None and np.ndim(tool_rgb) == 2 and len(tool_rgb) > 1:  # accents: choose by colour too
-            from dataclasses import replace
-
-            from .policy.dreamitate import ACCENT_COLOR_SELECT
-
-            config = replace(config, color_select=ACCENT_COLOR_SELECT)
+        # several colours: the tool's own and its accents' (choose the poses by colour too)
+        config = default_track_config(f1.shape[2], f1.shape[1], symmetry=symmetry,
+                                      accents=tool_rgb is not None and np.ndim(tool_rgb) == 2)
     res = track_stereo_video(f1, f2, rig, mesh, tool_rgb, config=config, background1=bg1, background2=bg2)
     T_c1 = np.asarray(res.T_cam1_tool, np.float64)
     valid = np.asarray(res.valid, bool)

@@ -391,7 +391,8 @@ def make_generate_fn(pipeline_cfg, params, cfg: PolicyConfig) -> Callable:
 ACCENT_COLOR_SELECT = 0.5
 
 
-def default_track_config(width: int, height: int, tool: Optional[str] = None, symmetry: Optional[int] = None):
+def default_track_config(width: int, height: int, tool: Optional[str] = None, symmetry: Optional[int] = None,
+                         accents: Optional[bool] = None):
     """The tracker's settings for frames of ``width x height``.
 
     Up to 256 px (the small models' 192x112) a lighter budget than the tracker's defaults
@@ -415,7 +416,8 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     6 mm and all 32 round trips within 15 mm (experiments/RESULTS.md, sessions 14-15). Larger
     frames: the tracker's defaults. A tool with parts of another colour (``tools.ToolSpec.accents``;
     ``tool`` may be a ``ToolSpec``, e.g. ``tools.two_tone_scooper()``) is also chosen by its
-    colours (``TrackConfig.color_select = ACCENT_COLOR_SELECT``): seen at 192x112 the scooper's
+    colours (``TrackConfig.color_select = ACCENT_COLOR_SELECT``; ``accents`` says so for a tool
+    that is not one of ours, e.g. a real one given several colours): seen at 192x112 the scooper's
     cup, nearly symmetric about the handle, was tracked pouring the wrong way, -80 deg for +100
     (experiments/RESULTS.md, which also has why the default scooper stays one colour)."""
     from ..sim import tools
@@ -425,8 +427,9 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
     n_sym = int(symmetry) if symmetry is not None else TOOL_SYMMETRIES.get(tool, 1)
     if n_sym < 1:
         raise ValueError(f"default_track_config: symmetry order must be >= 1, got {symmetry}")
-    known = isinstance(tool, tools.ToolSpec) or tool in tools.TOOLS
-    color_select = ACCENT_COLOR_SELECT if known and tools.tool_spec(tool).accents else 0.0
+    if accents is None:
+        accents = (isinstance(tool, tools.ToolSpec) or tool in tools.TOOLS) and bool(tools.tool_spec(tool).accents)
+    color_select = ACCENT_COLOR_SELECT if accents else 0.0
     if max(int(width), int(height)) <= 256:
         return TrackConfig(refine=RefineConfig(coarse_size=24, fine_size=48, n_hypotheses=256, top_k=4, coarse_iters=4,
                                                fine_iters=8), coarse_faces=100, fine_faces=200, joint_top_k=2,

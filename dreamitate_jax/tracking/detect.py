@@ -35,8 +35,8 @@ frame (the empty scene; in a generated video, the input image):
 
 Outputs a :class:`Detection` with the tool mask, an *ignore* mask (foreground that is not tool:
 the hand and other moving things -- unknown for render-and-compare, neither tool nor
-background; accent pixels are in it too), the accent mask, the tool's box and a found flag. The tool's own rim -- changed pixels within
-``rim_px`` of the mask that fail the pixel test (covered by less than about half) -- is
+background; accent pixels are in it too), the accent mask, the tool's box and a found flag. The
+tool's own rim -- changed pixels within ``rim_px`` of the mask that fail the pixel test (covered by less than about half) -- is
 background, not unknown: unknown pixels around the mask let the fitted silhouette grow for free
 (at 192x112 the tracked pusher sat ~2 mm closer to the cameras than the truth).
 """

@@ -16,8 +16,8 @@ so that faces share edges.
 Meshes enter through :func:`load_mesh` (files, via trimesh) or :func:`make_mesh` (arrays). Both
 validate: non-empty, finite vertices, faces that index existing vertices; degenerate faces
 (repeated indices or zero area) are removed with a warning; a closed mesh wound inwards is
-turned outwards (the rasteriser takes its colours from the faces seen from the front). Units are always stated by the caller
-("m" or "mm"), never guessed from the extent.
+turned outwards (the rasteriser takes its colours from the faces seen from the front). Units are
+always stated by the caller ("m" or "mm"), never guessed from the extent.
 
 :func:`decimate` reduces a mesh to a face budget (trimesh's quadric decimation when the optional
 ``fast_simplification`` package is installed, else our own vertex clustering), and

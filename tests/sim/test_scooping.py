@@ -90,3 +90,29 @@ def test_expert_scoop_transfers_and_shifted_fails():
     bad_traj[:, 0, 3] += 0.15  # the same scoop 15 cm beside the full bowl
     bad, _ = _run_expert(m, sc, h, bad_traj)
     assert not bool(bad["success"])
+
+
+def test_bowl_hues_keep_away_from_the_scooper():
+    """Every training and test bowl's hue (colorsys, from its RGB) is at least BOWL_HUE_MARGIN deg
+    from the scooper's hue on the circle; the sets keep their sizes and share no colour; the free
+    arcs match a brute-force scan of the circle, also for bands that wrap past 0 deg or merge."""
+    import colorsys
+
+    tool_h = 360.0 * colorsys.rgb_to_hsv(*tools.tool_spec("scooper").rgba[:3])[0]
+    hues = {}
+    for name, bowls in (("train", so.TRAIN_BOWLS), ("test", so.TEST_BOWLS)):
+        h = np.array([360.0 * colorsys.rgb_to_hsv(*c)[0] for _, _, c in bowls])
+        d = np.abs((h - tool_h + 180.0) % 360.0 - 180.0)
+        assert d.min() >= so.BOWL_HUE_MARGIN - 0.5, (name, h, d)
+        hues[name] = h
+    assert len(hues["train"]) == 17 and len(hues["test"]) == 8
+    assert not {tuple(c) for _, _, c in so.TRAIN_BOWLS} & {tuple(c) for _, _, c in so.TEST_BOWLS}
+    grid = np.arange(0.0, 360.0, 0.25)
+    for avoid, margin in (([129.2], 35.0), ([10.0, 350.0], 35.0), ([0.0], 10.0), ([100.0, 225.0], 35.0)):
+        arcs = so._free_arcs(avoid, margin)
+        free = np.min([np.abs((grid - a + 180.0) % 360.0 - 180.0) for a in avoid], 0) > margin
+        got = np.zeros_like(free)
+        for a, b in arcs:
+            got |= ((grid / 360.0 - a) % 1.0) < (b - a)
+        interior = np.min([np.abs(np.abs((grid - a + 180.0) % 360.0 - 180.0) - margin) for a in avoid], 0) > 0.3
+        np.testing.assert_array_equal(got[interior], free[interior])

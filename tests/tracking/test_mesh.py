@@ -117,3 +117,19 @@ def test_sample_surface_area_weighted():
     # uniform within a face: mean of the unit square's samples is its centre
     np.testing.assert_allclose(small[:, :2].mean(0), [0.5, 0.5], atol=0.02)
     np.testing.assert_array_equal(p, np.asarray(sample_surface(m, 20000, seed=3)))
+
+
+def test_closed_mesh_wound_inwards_is_turned_outwards():
+    """A cube whose faces all wind inwards (trimesh's volume negative) is loaded wound outwards:
+    its faces' normals point away from the centre, as trimesh's own fix_normals orients them; an
+    outward cube is left as it is."""
+    box = trimesh.creation.box((0.02, 0.03, 0.04))
+    inward = box.faces[:, ::-1]
+    assert trimesh.Trimesh(box.vertices, inward, process=False).volume < 0
+    for faces in (inward, box.faces):
+        m = make_mesh(box.vertices, faces)
+        t = trimesh.Trimesh(np.asarray(m.verts), np.asarray(m.faces), process=False)
+        assert t.volume > 0
+        ref = t.copy()
+        trimesh.repair.fix_normals(ref)
+        np.testing.assert_array_equal(np.asarray(m.faces), ref.faces)

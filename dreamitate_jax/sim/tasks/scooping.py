@@ -4,9 +4,10 @@ empty bowl.
 
 Bowls are static rings of ``BOWL_SEGMENTS`` wall boxes on a floor box (MJX-friendly: no
 cylinders, no meshes in contacts), with sizes and colours from disjoint train (17) / test (8)
-sets, their hues at least ``BOWL_HUE_MARGIN`` degrees from the scooper's colours (its green and
-its lining's blue: a bowl of the tool's colour in a shadow or uncovered by the beans became tool
-to the colour segmentation, experiments/RESULTS.md); particles ("beans") are ``N_PARTICLES`` spheres of r 7 mm in 8 train / 4 test colours;
+sets, their hues at least ``BOWL_HUE_MARGIN`` degrees from the scooper's colours (a bowl of the
+tool's hue, in the tool's shadow or where beans landed, became tool to the colour segmentation:
+experiments/RESULTS.md); particles ("beans") are ``N_PARTICLES`` spheres of r 7 mm in 8 train /
+4 test colours;
 distractors: 1 per training scene, 5 per test scene (static primitives, disjoint sets).
 """
 
@@ -85,7 +86,9 @@ def _bowl_set(n, r_lo, r_hi, h_lo, h_hi, hue0, seed):
 
 
 # (inner radius, wall height, colour); the test bowls are larger/shallower with other hues
-TRAIN_BOWLS = _bowl_set(17, 0.06, 0.07, 0.028, 0.035, 0.0, 17)
+# the training hues start 1/16 of a training step in: from 0, the 9th training hue (9/17) was the
+# 5th test hue (0.5/17 + 4/8), one colour in both sets
+TRAIN_BOWLS = _bowl_set(17, 0.06, 0.07, 0.028, 0.035, 0.0625 / 17, 17)
 TEST_BOWLS = _bowl_set(8, 0.07, 0.075, 0.025, 0.03, 0.5 / 17, 8)
 TRAIN_COLOURS = [(0.55, 0.3, 0.1), (0.9, 0.85, 0.6), (0.2, 0.6, 0.2), (0.8, 0.1, 0.1), (0.95, 0.6, 0.1),
                  (0.3, 0.2, 0.15), (0.95, 0.95, 0.9), (0.6, 0.5, 0.2)]
