@@ -20,8 +20,11 @@ a silhouette tracker cannot tell those poses apart, and neither can MegaPose.
 
 Usage::
 
-    python experiments/tracking_accuracy.py [--frames 6] [--scale 1.0] [--tools brush,pusher]
-        [--fusion joint|midpoint|both] [--out out/tracking_accuracy.json]
+    python experiments/tracking_accuracy.py [--frames 6] [--clips 1] [--span 1.0] [--scale 1.0]
+        [--tools brush,pusher] [--fusion joint|midpoint|both] [--out out/tracking_accuracy.json]
+
+Each cell pools the frames of ``--clips`` trajectories per tool; errors are over every frame and,
+separately, over the frames the tracker flags valid (what the policy passes on).
 """
 from __future__ import annotations
 
@@ -78,19 +81,38 @@ def scene_xml(tool: str, rig: StereoRig) -> str:
 </mujoco>"""
 
 
-def trajectory(n: int, seed: int) -> np.ndarray:
+# the clip seed of each tool (its first clip; clip j adds 10 j): the seeds the published tables
+# used (the tools' positions in the default --tools list; gripper_right was run on its own)
+TOOL_SEEDS = {"gripper_left": 100, "scooper": 101, "brush": 102, "pusher": 103, "gripper_right": 100}
+
+
+def trajectory(n: int, seed: int, span: float = 1.0) -> np.ndarray:
     """Smooth held-out tool poses ``(n, 4, 4)`` in the world: the tool axis (+z, away from the
-    flange) points down-ish, the tool sweeps ~10 cm over the clip and turns by up to ~40 deg."""
+    flange) points down-ish, the tool sweeps ~10 cm over the clip and turns by up to ~40 deg
+    whatever ``n`` (the path of 6 frames, sampled more densely for more; ``span`` scales it: at
+    4.6 a 24-frame clip takes its 6-frame steps and runs out of both views)."""
     rng = np.random.default_rng(seed)
     p0 = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(0.2, 0.26)])
     v = rng.normal(size=3) * np.array([0.012, 0.012, 0.004])
     r0 = Rotation.from_euler("xyz", [np.pi + rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-np.pi, np.pi)])
     w = rng.normal(size=3) * 0.06
+    step = span * 5.0 / max(n - 1, 1)  # 1 for the 6-frame clip: its poses are unchanged
     out = []
     for i in range(n):
-        R = (Rotation.from_rotvec(w * i) * r0).as_matrix()
-        out.append(np.asarray(geo.make_pose(jnp.asarray(R), jnp.asarray(p0 + v * i)), np.float64))
+        R = (Rotation.from_rotvec(w * (i * step)) * r0).as_matrix()
+        out.append(np.asarray(geo.make_pose(jnp.asarray(R), jnp.asarray(p0 + v * (i * step))), np.float64))
     return np.stack(out)
+
+
+def out_of_view(mesh, T_cam, cam) -> np.ndarray:
+    """``(T,)`` the fraction of the tool's vertices that project outside the image (or behind
+    the camera) at each camera-frame pose ``T_cam (T, 4, 4)``."""
+    V = np.asarray(mesh.verts, np.float64)
+    P = np.einsum("tij,nj->tni", T_cam[:, :3, :3], V) + T_cam[:, None, :3, 3]
+    z = np.maximum(P[..., 2], 1e-9)
+    u, v = cam.fx * P[..., 0] / z + cam.cx, cam.fy * P[..., 1] / z + cam.cy
+    inside = (P[..., 2] > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    return 1.0 - inside.mean(1)
 
 
 def render_clip(tool: str, rig: StereoRig, T_world_tool: np.ndarray):
@@ -168,6 +190,8 @@ def evaluate(T_est, T_gt, pts, syms):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=6, help="tool frames per clip (plus the empty frame 0)")
+    ap.add_argument("--clips", type=int, default=1, help="clips per tool (independent trajectories), pooled")
+    ap.add_argument("--span", type=float, default=1.0, help="scale of each clip's motion (see trajectory)")
     ap.add_argument("--scale", type=float, default=1.0, help="image scale relative to 768x448")
     ap.add_argument("--tools", default="gripper_left,scooper,brush,pusher")
     ap.add_argument("--fusion", default="both", choices=["joint", "midpoint", "both"])
@@ -187,48 +211,73 @@ def main(argv=None):
     if (W, H) != (768, 448):
         rig = rig.replace(cam1=rig.cam1.resize(W, H), cam2=rig.cam2.resize(W, H))
     fusions = ["joint", "midpoint"] if args.fusion == "both" else [args.fusion]
-    report = {"image_size": [W, H], "frames_per_clip": args.frames, "device": str(jax.devices()[0]),
+    report = {"image_size": [W, H], "frames_per_clip": args.frames, "clips": args.clips, "span": args.span,
+              "device": str(jax.devices()[0]),
               "hypotheses": args.hypotheses, "fine_size": args.fine_size, "tools": {}}
-    for k, tool in enumerate(args.tools.split(",")):
+    for tool in args.tools.split(","):
         tm = sim_tool_mesh(tool)
         mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name=tool)
         pts = sample_surface(mesh, 2000, seed=0)
         syms = symmetries(mesh)
-        T_world = trajectory(args.frames, seed=100 + k)
-        t0 = time.time()
-        f1, f2 = render_clip(tool, rig, T_world)
-        t_render = time.time() - t0
-        T1_gt = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
-        T2_gt = np.linalg.inv(np.asarray(rig.T_world_cam2, np.float64))[None] @ T_world
-        entry = {"faces": mesh.num_faces, "n_symmetries": len(syms), "render_s": t_render,
-                 "tool_rgb": list(tool_spec(tool).rgba[:3])}
-        for fusion in fusions:
-            cfg = TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size), fusion=fusion)
-            meshes = prepare_meshes(mesh, cfg)
+        entry = {"faces": mesh.num_faces, "n_symmetries": len(syms), "tool_rgb": list(tool_spec(tool).rgba[:3]),
+                 "clips": []}
+        runs = {f: [] for f in fusions}
+        for j in range(args.clips):
+            seed = TOOL_SEEDS.get(tool, 100) + 10 * j
+            T_world = trajectory(args.frames, seed=seed, span=args.span)
             t0 = time.time()
-            res = track_stereo_video(f1, f2, rig, mesh, config=cfg, meshes=meshes)
-            jax.block_until_ready(res)
-            t_track = time.time() - t0
-            sl = slice(1, None)  # frame 0 is the empty scene
+            f1, f2 = render_clip(tool, rig, T_world)
+            T1_gt = np.linalg.inv(np.asarray(rig.T_world_cam1, np.float64))[None] @ T_world
+            T2_gt = np.linalg.inv(np.asarray(rig.T_world_cam2, np.float64))[None] @ T_world
+            clip = {"seed": seed, "render_s": time.time() - t0,
+                    "out_of_view": [out_of_view(mesh, T1_gt, rig.cam1).tolist(), out_of_view(mesh, T2_gt, rig.cam2).tolist()]}
+            for fusion in fusions:
+                cfg = TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size),
+                                  fusion=fusion)
+                t0 = time.time()
+                res = track_stereo_video(f1, f2, rig, mesh, config=cfg, meshes=prepare_meshes(mesh, cfg))
+                jax.block_until_ready(res)
+                sl = slice(1, None)  # frame 0 is the empty scene
+                r = {"T1": np.asarray(res.T_cam1_tool[sl]), "V1": np.asarray(res.T_cam1_tool_view1[sl]),
+                     "V2": np.asarray(res.T_cam2_tool_view2[sl]), "M": np.asarray(res.T_cam1_tool_midpoint[sl]),
+                     "gt1": T1_gt, "gt2": T2_gt, "valid": np.asarray(res.valid[sl]), "score": np.asarray(res.score[sl]),
+                     "frame0_valid": bool(res.valid[0]), "s": time.time() - t0}
+                runs[fusion].append(r)
+                clip[fusion] = {"valid": r["valid"].tolist(), "score": r["score"].tolist(), "frame0_valid": r["frame0_valid"],
+                                "track_s_incl_compile": r["s"]}
+            entry["clips"].append(clip)
+        for fusion in fusions:
+            cat = {k: np.concatenate([r[k] for r in runs[fusion]]) for k in ("T1", "V1", "V2", "M", "gt1", "gt2", "valid", "score")}
             entry[fusion] = {
-                "fused": evaluate(res.T_cam1_tool[sl], T1_gt, pts, syms),
-                "view1": evaluate(res.T_cam1_tool_view1[sl], T1_gt, pts, syms),
-                "view2": evaluate(res.T_cam2_tool_view2[sl], T2_gt, pts, syms),
-                "valid": np.asarray(res.valid[sl]).tolist(),
-                "frame0_valid": bool(res.valid[0]),
-                "score": np.asarray(res.score[sl]).tolist(),
-                "track_s_incl_compile": t_track,
+                "fused": evaluate(cat["T1"], cat["gt1"], pts, syms),
+                "view1": evaluate(cat["V1"], cat["gt1"], pts, syms),
+                "view2": evaluate(cat["V2"], cat["gt2"], pts, syms),
+                "valid": cat["valid"].tolist(),
+                "score": cat["score"].tolist(),
+                "frame0_valid": [r["frame0_valid"] for r in runs[fusion]],
+                "track_s_incl_compile": [r["s"] for r in runs[fusion]],
             }
             if fusion == "joint":
-                entry["midpoint_of_same_run"] = evaluate(res.T_cam1_tool_midpoint[sl], T1_gt, pts, syms)
+                entry["midpoint_of_same_run"] = evaluate(cat["M"], cat["gt1"], pts, syms)
             e = entry[fusion]["fused"]
+            n = len(cat["valid"])
+            # the valid frames alone: what the policy passes on (it drops the flagged ones)
+            ok = cat["valid"]
+            ev_ok = evaluate(cat["T1"][ok], cat["gt1"][ok], pts, syms) if ok.any() else None
+            entry[fusion]["fused_valid_only"] = ev_ok
+            tail = "" if ev_ok is None else (f"; valid frames: re {ev_ok['re_sym_deg']['median']:.2f}/"
+                                              f"{ev_ok['re_sym_deg']['p90']:.2f} (max {max(ev_ok['per_frame']['re_sym_deg']):.1f}) "
+                                              f"te {ev_ok['te_mm']['median']:.2f}/{ev_ok['te_mm']['p90']:.2f} "
+                                              f"(max {max(ev_ok['per_frame']['te_mm']):.1f})")
             print(f"{tool:14s} {fusion:8s} re {e['re_deg']['median']:.2f}/{e['re_deg']['p90']:.2f} deg "
                   f"(sym {e['re_sym_deg']['median']:.2f}/{e['re_sym_deg']['p90']:.2f}) "
-                  f"te {e['te_mm']['median']:.2f}/{e['te_mm']['p90']:.2f} mm  valid "
-                  f"{sum(entry[fusion]['valid'])}/{args.frames}  ({t_track:.0f} s)", flush=True)
+                  f"te {e['te_mm']['median']:.2f}/{e['te_mm']['p90']:.2f} mm  valid {int(ok.sum())}/{n}{tail}  "
+                  f"({sum(r['s'] for r in runs[fusion]):.0f} s)", flush=True)
         report["tools"][tool] = entry
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=1))
+        tmp = Path(args.out).with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(report, indent=1))
+        tmp.replace(args.out)
     print(json.dumps({t: {f: v[f]["fused"]["re_sym_deg"] | {"te": v[f]["fused"]["te_mm"]} for f in fusions}
                       for t, v in report["tools"].items()}, indent=1))
     return 0

@@ -199,7 +199,10 @@ def init_translation(R, mesh: Mesh, cam, bbox, n_iter: int = 3):
 
 def crop_obs(obs: ViewObs, crop: Crop, size: int, with_color: bool) -> CropObs:
     mask = crop_image(obs.mask, crop, size)
-    valid = crop_image(obs.valid, crop, size, cval=1.0)
+    # crop pixels beyond the image carry no evidence (valid 0): a tool leaving the frame is fitted
+    # to what is seen; counted as background they pulled it back inside (50-160 deg off at
+    # 768x448 with a third of it out of view, experiments/RESULTS.md)
+    valid = crop_image(obs.valid, crop, size, cval=0.0)
     if with_color:
         chroma, cmask = crop_image(obs.chroma, crop, size), crop_image(obs.cmask, crop, size)
     else:

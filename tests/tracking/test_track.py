@@ -322,3 +322,46 @@ def test_colour_tells_the_two_tone_scooper_from_its_turned_copy(tmp_path):
     co = rf.crop_obs(o1, rf.view_crop(o1, T_true, mesh_f, S, rc.crop_margin), S, True)
     col = [float(jnp.sum(rf.residuals(T, mesh_f, o1.cam, co, 0.5, rc, S)[S * S:] ** 2)) for T in (T_true, T_turn)]
     assert col[0] < 0.5 * col[1], col
+
+
+def test_a_tool_leaving_the_image_is_fitted_to_what_is_seen():
+    """A tool 46% of whose vertices lie beyond the image's right edge (painted by the
+    independent renderer), against the same tool in full view: the pixels outside the image
+    carry no evidence, so the true pose scores as well as in full view and the refinement from a
+    4 mm / 3 deg start comes back as close. (While those pixels counted as background, the true
+    pose of the cut view scored 0.43 and refinement ended 71 mm off, pulling the tool into the
+    image; at 768x448, frames with the tool partly out of view were tracked 50-160 deg off:
+    experiments/RESULTS.md.)"""
+    from dreamitate_jax.tracking.refine import crop_obs, iou_score, make_view_obs, refine_from, view_crop
+
+    W, H = 160, 120
+    cam = np.array([300.0, 300.0, 79.5, 59.5], np.float32)
+    tool = painter.tool_mesh()
+    mesh = make_mesh(*tool)
+    cfg = RefineConfig(fine_size=64, fine_iters=8)
+    S = cfg.fine_size
+    R = geo.so3_exp(jnp.array([0.35, -0.25, 0.4]))
+    got = {}
+    for x in (0.0, 0.075):  # in full view; cut by the right edge
+        T = np.asarray(geo.make_pose(R, jnp.array([x, 0.0, 0.35])), np.float64)
+        out = np.mean(painter.project(painter.transform(T, tool[0]), cam)[:, 0] >= W)
+        img, (cov,) = painter.render_scene(T, tool, cam, W, H, painter.table_background(W, H), with_hand=False)
+        mask = cov > 0.5
+        ys, xs = np.nonzero(mask)
+        bbox = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float32)
+        obs = make_view_obs(mask, np.zeros_like(mask), img, bbox, np.array(True), cam)
+        Tj = jnp.asarray(T, jnp.float32)
+        crop = view_crop(obs, Tj, mesh, S, cfg.crop_margin)
+        iou = float(iou_score(Tj, mesh, obs.cam, crop_obs(obs, crop, S, False), cfg, S))
+        T0 = geo.make_pose(geo.so3_exp(jnp.array([0.03, -0.03, 0.03])) @ Tj[:3, :3], Tj[:3, 3] + jnp.array([0.004, 0.0, 0.0]))
+        T_ref, score = refine_from(T0, mesh, obs, cfg)
+        got[x] = dict(out=out, reach=float(crop.x0 + S * crop.scale), iou=iou, score=float(score),
+                      te=float(translation_error_mm(T_ref[None], Tj[None])[0]),
+                      re=float(rotation_error_deg(T_ref[None], Tj[None])[0]))
+    full, cut = got[0.0], got[0.075]
+    assert full["out"] == 0.0 or full["out"] < 0.05, full  # (a corner of the handle may touch the edge)
+    assert 0.3 < cut["out"] < 0.6 and cut["reach"] > W, cut  # the crop reaches past the edge
+    # measured: IoU 0.878 / 0.874, score 0.878 / 0.871, 1.5 / 0.9 mm, 1.5 / 1.4 deg (full / cut)
+    assert cut["iou"] > full["iou"] - 0.02 and cut["score"] > full["score"] - 0.02, got
+    assert full["te"] < 2.0 and full["re"] < 2.0, full
+    assert cut["te"] < 2.0 and cut["re"] < 2.0, cut
