@@ -109,8 +109,9 @@ def out_of_view(mesh, T_cam, cam) -> np.ndarray:
     the camera) at each camera-frame pose ``T_cam (T, 4, 4)``."""
     V = np.asarray(mesh.verts, np.float64)
     P = np.einsum("tij,nj->tni", T_cam[:, :3, :3], V) + T_cam[:, None, :3, 3]
-    z = np.maximum(P[..., 2], 1e-9)
-    u, v = cam.fx * P[..., 0] / z + cam.cx, cam.fy * P[..., 1] / z + cam.cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.asarray(cam.project(P))
+    u, v = uv[..., 0], uv[..., 1]
     inside = (P[..., 2] > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     return 1.0 - inside.mean(1)
 
