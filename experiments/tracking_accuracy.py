@@ -223,6 +223,9 @@ def main(argv=None):
         entry = {"faces": mesh.num_faces, "n_symmetries": len(syms), "tool_rgb": list(tool_spec(tool).rgba[:3]),
                  "clips": []}
         runs = {f: [] for f in fusions}
+        cfgs = {f: TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size), fusion=f)
+                for f in fusions}
+        meshes = {f: prepare_meshes(mesh, cfgs[f]) for f in fusions}  # decimated once per tool
         for j in range(args.clips):
             seed = TOOL_SEEDS.get(tool, 100) + 10 * j
             T_world = trajectory(args.frames, seed=seed, span=args.span)
@@ -233,10 +236,8 @@ def main(argv=None):
             clip = {"seed": seed, "render_s": time.time() - t0,
                     "out_of_view": [out_of_view(mesh, T1_gt, rig.cam1).tolist(), out_of_view(mesh, T2_gt, rig.cam2).tolist()]}
             for fusion in fusions:
-                cfg = TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size),
-                                  fusion=fusion)
                 t0 = time.time()
-                res = track_stereo_video(f1, f2, rig, mesh, config=cfg, meshes=prepare_meshes(mesh, cfg))
+                res = track_stereo_video(f1, f2, rig, mesh, config=cfgs[fusion], meshes=meshes[fusion])
                 jax.block_until_ready(res)
                 sl = slice(1, None)  # frame 0 is the empty scene
                 r = {"T1": np.asarray(res.T_cam1_tool[sl]), "V1": np.asarray(res.T_cam1_tool_view1[sl]),
