@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--ema-decay", type=float, default=0.999)
+    p.add_argument("--compute-dtype", default=None,
+                   help="UNet compute dtype of the UNet stage, e.g. bfloat16 (params and Adam stay fp32; default fp32)")
     p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
     p.add_argument("--vae-pack", default=None, help="a trained VAE pack to freeze (skips the VAE stage; e.g. one "
                                                    "brought back from an earlier GPU call)")
@@ -210,6 +212,8 @@ def main(argv=None) -> int:
         argv_t += ["--deadline", f"{deadline:.1f}"]
     if a.init_pack is not None:
         argv_t += ["--init-pack", a.init_pack]
+    if a.compute_dtype is not None:
+        argv_t += ["--compute-dtype", a.compute_dtype]
     if a.no_progress:
         argv_t.append("--no-progress")
     rc = train_cli.main(argv_t)

@@ -228,7 +228,21 @@ def write_samples(out_dir: Path, step: int, params, pcfg, cond_images, fps: floa
 # ----------------------------------------------------------------------------- main
 
 
+def _check_finite(metrics: dict, step: int, ckpt) -> None:
+    """Stop before a non-finite loss or gradient norm reaches a checkpoint or the export."""
+    import numpy as np
+
+    bad = [k for k in ("loss", "grad_norm") if k in metrics and not np.isfinite(metrics[k])]
+    if bad:
+        last = ckpt.latest_step()
+        raise FloatingPointError(
+            f"train-video: {', '.join(f'{k}={metrics[k]}' for k in bad)} at step {step}; nothing saved from this "
+            f"state. The last checkpoint is {'step ' + str(last) if last is not None else 'none'} (rerun with the "
+            "same --out to resume from it, e.g. with a lower --lr)")
+
+
 def main(argv=None) -> int:
+    t_proc = time.time()
     args = build_parser().parse_args(argv)
     if args.compilation_cache:
         import jax
@@ -384,10 +398,17 @@ def main(argv=None) -> int:
             state, metrics = step_fn(state, gb, T.step_key(state))
             step += 1
             clips_since += tcfg.batch_size
+            if step == start + 1 and is_main:
+                jax.block_until_ready(metrics)
+                print(f"step {step}: first step (compile included) after {time.time() - t_start:.1f} s, "
+                      f"{time.time() - t_proc:.1f} s since start-up", flush=True)
             if bar is not None:
                 bar.update(1)
-            if step % tcfg.log_every == 0 or step == tcfg.steps:
+            saving = step % tcfg.checkpoint_every == 0 or step == tcfg.steps
+            if step % tcfg.log_every == 0 or step == tcfg.steps or saving:
                 m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                _check_finite(m, step, ckpt)
+            if step % tcfg.log_every == 0 or step == tcfg.steps:
                 now = time.time()
                 m["clips_per_s"] = clips_since / max(now - t_last, 1e-9)
                 t_last, clips_since = now, 0
@@ -396,7 +417,7 @@ def main(argv=None) -> int:
                     (bar.write if bar is not None else print)(f"step {step} {line}")
                     writer.scalars(step, m)
                     writer.flush()
-            if step % tcfg.checkpoint_every == 0 or step == tcfg.steps:
+            if saving:
                 ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
             if args.sample_every > 0 and step % args.sample_every == 0 and is_main:
                 key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), step)
@@ -411,6 +432,7 @@ def main(argv=None) -> int:
                     "--deadline" if args.deadline is not None and now > args.deadline else None)
             if over is not None and step < tcfg.steps:
                 if step % tcfg.checkpoint_every:
+                    _check_finite({k: float(v) for k, v in jax.device_get(metrics).items()}, step, ckpt)
                     ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
                 stopped_early = True
                 (bar.write if bar is not None else print)(f"step {step}: {over} reached, "

@@ -246,3 +246,19 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
     moved = sum(not np.allclose(np.asarray(flatten_params(params["unet"])[k]), np.asarray(v), atol=1e-2)
                 for k, v in fresh.items())
     assert moved > 10  # the UNet trained (seed-0 init vs exported weights)
+
+
+def test_train_video_stops_on_a_non_finite_loss_without_saving_it(tmp_path):
+    """lr 1e30 blows the params up after step 1: step 2's loss is not finite. The run stops there
+    with a clear error; the step-1 checkpoint stays the latest, and nothing is exported."""
+    data = make_episodes(tmp_path / "data", n=2)
+    args = [sys.executable, str(SCRIPT), "--task", "push_shape", "--config", "tiny", "--data", str(data),
+            "--out", str(tmp_path / "run"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "1",
+            "--log-every", "100", "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints",
+            "--lr", "1e30", "--warmup-steps", "0", "--export", str(tmp_path / "pack")]
+    r = subprocess.run(args, env=_env(), capture_output=True, text=True, timeout=400)
+    assert r.returncode != 0, r.stdout + r.stderr
+    assert "FloatingPointError: train-video: " in r.stderr and "at step 2; nothing saved" in r.stderr, r.stderr[-3000:]
+    assert "The last checkpoint is step 1" in r.stderr
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
+    assert not (tmp_path / "pack").exists()
