@@ -29,6 +29,7 @@ separately, over the frames the tracker flags valid (what the policy passes on).
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import sys
@@ -198,8 +199,16 @@ def main(argv=None):
     ap.add_argument("--fusion", default="both", choices=["joint", "midpoint", "both"])
     ap.add_argument("--hypotheses", type=int, default=1024)
     ap.add_argument("--fine-size", type=int, default=96)
+    ap.add_argument("--opt", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a TrackConfig field to override (repeatable), e.g. axis_smoothing=0.5")
     ap.add_argument("--out", default="out/tracking_accuracy.json")
     args = ap.parse_args(argv)
+    overrides = {}
+    for o in args.opt:
+        k, sep, v = o.partition("=")
+        if not sep or k not in TrackConfig.__dataclass_fields__ or k in ("refine", "detect", "fusion"):
+            ap.error(f"--opt {o!r}: expected FIELD=VALUE with FIELD a plain TrackConfig field")
+        overrides[k] = ast.literal_eval(v)
     from dreamitate_jax.jaxcache import enable_compilation_cache
 
     enable_compilation_cache()  # the tracker compiles for ~1 min on a CPU; reruns load it
@@ -214,7 +223,7 @@ def main(argv=None):
     fusions = ["joint", "midpoint"] if args.fusion == "both" else [args.fusion]
     report = {"image_size": [W, H], "frames_per_clip": args.frames, "clips": args.clips, "span": args.span,
               "device": str(jax.devices()[0]),
-              "hypotheses": args.hypotheses, "fine_size": args.fine_size, "tools": {}}
+              "hypotheses": args.hypotheses, "fine_size": args.fine_size, "track_opts": overrides, "tools": {}}
     for tool in args.tools.split(","):
         tm = sim_tool_mesh(tool)
         mesh = make_mesh(tm.vertices, tm.faces, np.asarray(tm.visual.face_colors)[:, :3], name=tool)
@@ -223,8 +232,8 @@ def main(argv=None):
         entry = {"faces": mesh.num_faces, "n_symmetries": len(syms), "tool_rgb": list(tool_spec(tool).rgba[:3]),
                  "clips": []}
         runs = {f: [] for f in fusions}
-        cfgs = {f: TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size), fusion=f)
-                for f in fusions}
+        cfgs = {f: TrackConfig(refine=RefineConfig(n_hypotheses=args.hypotheses, fine_size=args.fine_size), fusion=f,
+                               **overrides) for f in fusions}
         meshes = {f: prepare_meshes(mesh, cfgs[f]) for f in fusions}  # decimated once per tool
         for j in range(args.clips):
             seed = TOOL_SEEDS.get(tool, 100) + 10 * j

@@ -435,7 +435,7 @@ def default_track_config(width: int, height: int, tool: Optional[str] = None, sy
                                                fine_iters=8), coarse_faces=100, fine_faces=200, joint_top_k=2,
                            joint_iters=6, redetect_thresh=0.5, valid_thresh=0.5,
                            axis_turns_deg=tuple(float(a) for a in range(30, 360 // n_sym, 30)),
-                           neighbour_rounds=2, flip_hypotheses=True, axis_smoothing=0.5, sweeps=2,
+                           neighbour_rounds=2, flip_hypotheses=True, axis_smoothing=0.5, smoothing_order=0, sweeps=2,
                            color_select=color_select)
     return TrackConfig(color_select=color_select)
 

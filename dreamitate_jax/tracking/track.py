@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field, replace
-from functools import partial
+from functools import partial, reduce
 from typing import NamedTuple, Optional
 
 import jax
@@ -82,7 +82,11 @@ class TrackConfig:
     (:func:`select_smooth`, a Viterbi pass) to maximise the summed IoU minus ``axis_smoothing``
     times the angle (in units of pi) the tool's z axis turns between consecutive frames, instead
     of frame by frame (used by the neighbour rounds too): a flip is then taken only where the
-    silhouettes clearly ask for it. 0: per frame (:func:`_select`); sweeps: then this many
+    silhouettes clearly ask for it. 0: per frame (:func:`_select`); smoothing_order: what
+    ``axis_smoothing`` charges: 0, the turn of the z axis alone (turns about the axis are free: a
+    rod seen small); n >= 1, the turn of the whole rotation, less any multiple of 360/n deg about
+    the tool's z axis (a tool with n-fold symmetry about its axis; 1: none) -- a flip about the
+    axis of an asymmetric tool is charged too; sweeps: then this many
     sequential passes through the clip, alternately forwards and backwards (:func:`_sweep`), each
     refining the pose kept at the frame before, moved by how far the triangulated centre of the
     two detection boxes moved, against the next frame: a pose right in some frames reaches all
@@ -109,12 +113,18 @@ class TrackConfig:
     joint_top_k: int = 8
     joint_sigma: tuple = (1.0, 0.5)
     axis_turns_deg: tuple = ()
-    neighbour_rounds: int = 0
+    neighbour_rounds: int = 1
     flip_hypotheses: bool = False
-    axis_smoothing: float = 0.0
+    axis_smoothing: float = 0.5
+    smoothing_order: int = 1
     sweeps: int = 0
     contour_edge_margin: float = 2.0
     color_select: float = 0.0
+
+    def __post_init__(self):
+        if isinstance(self.smoothing_order, bool) or not isinstance(self.smoothing_order, (int, np.integer)) \
+                or self.smoothing_order < 0:
+            raise ValueError(f"TrackConfig.smoothing_order: must be an int >= 0, got {self.smoothing_order!r}")
 
 
 class TrackResult(NamedTuple):
@@ -314,7 +324,24 @@ def _flips_about_centre(centre) -> jnp.ndarray:
     return jax.vmap(lambda R: geo.make_pose(R, c - R @ c))(Rs)
 
 
-def select_smooth(T_c, iou_c, found, weight: float, penalty=None):
+def _turn_angle(Ra, Rb, order: int = 0):
+    """Angle (rad) between rotations ``Ra (..., 3, 3)`` and ``Rb`` (broadcast): ``order`` 0, of
+    their z axes; n >= 1, of the whole rotations, the least over ``Rb`` turned by k 360/n deg
+    about its own z axis (k = 0 .. n - 1)."""
+    if order == 0:
+        cos = jnp.clip(jnp.sum(Ra[..., :, 2] * Rb[..., :, 2], -1), -1.0, 1.0)
+        return jnp.arccos(cos)
+    rel = jnp.swapaxes(Ra, -1, -2) @ Rb
+    angs = []
+    for k in range(int(order)):
+        a = 2.0 * np.pi * k / order
+        Rz = jnp.asarray([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]], Rb.dtype)
+        tr = jnp.trace(rel @ Rz, axis1=-2, axis2=-1)
+        angs.append(jnp.arccos(jnp.clip(0.5 * (tr - 1.0), -1.0, 1.0)))
+    return reduce(jnp.minimum, angs)
+
+
+def select_smooth(T_c, iou_c, found, weight: float, penalty=None, order: int = 0):
     """Candidates chosen jointly over the clip by dynamic programming (Viterbi).
 
     ``T_c (T, C, 4, 4)`` candidate poses, ``iou_c (T, C, 2)`` their IoUs, ``found (T, 2)``.
@@ -324,17 +351,21 @@ def select_smooth(T_c, iou_c, found, weight: float, penalty=None):
     with no detection in either view cost nothing (nothing is known there); a non-finite
     candidate is never chosen where a finite one exists. Returns ``(T (T, 4, 4), iou (T, 2))``
     like :func:`_select`; with ``weight = 0`` the same choice. ``penalty (T, C)``: subtracted
-    from ``u`` (the colour costs of ``TrackConfig.color_select``)."""
+    from ``u`` (the colour costs of ``TrackConfig.color_select``). ``order`` >= 1 charges the turn
+    of the whole rotation instead of the z axis's, modulo ``order``-fold turns about z
+    (:func:`_turn_angle`; ``TrackConfig.smoothing_order``)."""
     finite = jnp.all(jnp.isfinite(T_c), (-1, -2))
     u = _fit(T_c, iou_c, found[:, None, :])  # (T, C)
     if penalty is not None:
         u = u - penalty
-    z = jnp.where(finite[..., None], T_c[..., :3, 2], 0.0)
-    z = z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-9)
-    cos = jnp.clip(jnp.einsum("tik,tjk->tij", z[:-1], z[1:]), -1.0, 1.0)  # (T-1, C, C)
+    R = jnp.where(finite[..., None, None], T_c[..., :3, :3], jnp.eye(3, dtype=T_c.dtype))
+    if order == 0:  # unit z axes (a candidate's rotation may be slightly off orthonormal)
+        z = R[..., :, 2] / jnp.maximum(jnp.linalg.norm(R[..., :, 2], axis=-1, keepdims=True), 1e-9)
+        R = R.at[..., :, 2].set(z)
+    turn = _turn_angle(R[:-1, :, None], R[1:, None, :], order)  # (T-1, C_prev, C)
     seen = jnp.any(found, -1)
     link = (seen[:-1] & seen[1:]).astype(jnp.float32)[:, None, None]
-    pair = weight * link * jnp.arccos(cos) / jnp.pi
+    pair = weight * link * turn / jnp.pi
 
     def fwd(acc, xs):
         p, ut = xs
@@ -370,8 +401,8 @@ def _sweep(T_s, iou_s, mesh_f: Mesh, o1: ViewObs, o2: ViewObs, found, box, box_o
     seen = jnp.any(found, -1)
 
     def gain(T, iou, f, T_prev, link, a, b):
-        cos = jnp.clip(jnp.dot(T[:3, 2], T_prev[:3, 2]), -1.0, 1.0)
-        g = _fit(T, iou, f) - cfg.axis_smoothing * link * jnp.arccos(cos) / jnp.pi
+        g = _fit(T, iou, f) - cfg.axis_smoothing * link * _turn_angle(T_prev[:3, :3], T[:3, :3],
+                                                                       cfg.smoothing_order) / jnp.pi
         if cfg.color_select > 0:
             g = g - cfg.color_select * candidate_color_costs(T[None], mesh_ch, a, b, T_c2_c1, cfg)[0]
         return g
@@ -423,7 +454,7 @@ def _track_core(mesh_c, mesh_f, obs, rotations, rig, cfg: TrackConfig):
                          in_axes=(0, None, 0, 0, None, None))
         T_c, iou_c = joint(cands, mesh_f, o1, o2, T_c2_c1, cfg)  # (T, C, 4, 4), (T, C, 2)
         if cfg.axis_smoothing > 0:
-            choose = partial(select_smooth, found=found, weight=cfg.axis_smoothing)
+            choose = partial(select_smooth, found=found, weight=cfg.axis_smoothing, order=cfg.smoothing_order)
         else:
             choose = partial(_select, found=found)
         mesh_ch = chroma_mesh(mesh_f)

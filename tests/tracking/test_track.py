@@ -149,6 +149,46 @@ def test_select_smooth_is_the_exhaustive_optimum(seed):
     np.testing.assert_allclose(T0, T1)
 
 
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_select_smooth_with_whole_rotation_turns_is_the_exhaustive_optimum(order):
+    """``order`` n >= 1 charges the whole rotation's turn between frames, the least over n-fold
+    turns about the tool's z axis: the Viterbi choice equals brute force over all paths, with the
+    turn from scipy (magnitude of the relative rotation vector)."""
+    import itertools
+
+    from scipy.spatial.transform import Rotation
+
+    from dreamitate_jax.tracking.track import select_smooth
+
+    Tc, iou, found = _random_candidates(10 + order, T=5, C=3)
+    # candidate 2 is candidate 1 turned about its z axis: by 360/n (a free turn) for n > 1, by
+    # 1 rad for n = 1 (charged, though the z axis is the same)
+    turn_z = 2 * np.pi / order if order > 1 else 1.0
+    Tc[:, 2, :3, :3] = Tc[:, 1, :3, :3] @ Rotation.from_rotvec([0, 0, turn_z]).as_matrix()
+    w = 0.9
+    seen = found.any(-1)
+
+    def turn(Ra, Rb):
+        return min(np.linalg.norm(Rotation.from_matrix(Ra.T @ Rb @ Rotation.from_rotvec([0, 0, 2 * np.pi * k / order])
+                                                       .as_matrix()).as_rotvec()) for k in range(order))
+
+    def objective(path):
+        u = sum(float((iou[t, c] * found[t]).sum()) for t, c in enumerate(path))
+        cost = sum(turn(Tc[t - 1, path[t - 1], :3, :3], Tc[t, path[t], :3, :3]) / np.pi
+                   for t in range(1, len(path)) if seen[t - 1] and seen[t])
+        return u - w * cost
+
+    best = max(itertools.product(range(Tc.shape[1]), repeat=len(Tc)), key=objective)
+    got = select_smooth(jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found), w,
+                        order=order)[0]
+    assert _chosen(got, Tc) == best
+    if order == 1:  # not the z-axis objective's choice here (the test tells the two apart)
+        z_only = select_smooth(jnp.asarray(Tc, jnp.float32), jnp.asarray(iou, jnp.float32), jnp.asarray(found), w)[0]
+        assert _chosen(z_only, Tc) != best
+    with pytest.raises(ValueError, match="smoothing_order"):
+        TrackConfig(smoothing_order=-1)
+
+
 def test_select_smooth_rejects_a_short_flip_and_never_a_non_finite_pose():
     """A flipped candidate (z axis reversed) that fits two middle frames slightly better than the
     right pose is taken frame by frame but not over the clip; a NaN candidate is never chosen."""
