@@ -86,7 +86,12 @@ class TrackConfig:
     ``axis_smoothing`` charges: 0, the turn of the z axis alone (turns about the axis are free: a
     rod seen small); n >= 1, the turn of the whole rotation, less any multiple of 360/n deg about
     the tool's z axis (a tool with n-fold symmetry about its axis; 1: none) -- a flip about the
-    axis of an asymmetric tool is charged too; sweeps: then this many
+    axis of an asymmetric tool is charged too. The defaults (full-size frames) charge 0.5 per
+    180 deg of whole rotation and run one neighbour round: on 24 held-out poses per tool at
+    768x448 (``experiments/tracking_accuracy.py --clips 4``) the worst valid frame went from
+    178.6 to 0.8 deg (scooper; a half turn about its shaft fitted both views) and from 95.3 to
+    23.3 deg (gripper_right), every median and p90 the same or lower (experiments/RESULTS.md);
+    sweeps: then this many
     sequential passes through the clip, alternately forwards and backwards (:func:`_sweep`), each
     refining the pose kept at the frame before, moved by how far the triangulated centre of the
     two detection boxes moved, against the next frame: a pose right in some frames reaches all
