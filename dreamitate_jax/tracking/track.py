@@ -336,13 +336,11 @@ def _turn_angle(Ra, Rb, order: int = 0):
     if order == 0:
         cos = jnp.clip(jnp.sum(Ra[..., :, 2] * Rb[..., :, 2], -1), -1.0, 1.0)
         return jnp.arccos(cos)
-    rel = jnp.swapaxes(Ra, -1, -2) @ Rb
     angs = []
     for k in range(int(order)):
         a = 2.0 * np.pi * k / order
         Rz = jnp.asarray([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]], Rb.dtype)
-        tr = jnp.trace(rel @ Rz, axis1=-2, axis2=-1)
-        angs.append(jnp.arccos(jnp.clip(0.5 * (tr - 1.0), -1.0, 1.0)))
+        angs.append(geo.rotation_angle(Ra, Rb @ Rz))
     return reduce(jnp.minimum, angs)
 
 
