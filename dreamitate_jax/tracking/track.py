@@ -333,9 +333,10 @@ def _turn_angle(Ra, Rb, order: int = 0):
     """Angle (rad) between rotations ``Ra (..., 3, 3)`` and ``Rb`` (broadcast): ``order`` 0, of
     their z axes; n >= 1, of the whole rotations, the least over ``Rb`` turned by k 360/n deg
     about its own z axis (k = 0 .. n - 1)."""
-    if order == 0:
-        cos = jnp.clip(jnp.sum(Ra[..., :, 2] * Rb[..., :, 2], -1), -1.0, 1.0)
-        return jnp.arccos(cos)
+    if order == 0:  # unit z axes (a refined rotation may be slightly off orthonormal)
+        za, zb = Ra[..., :, 2], Rb[..., :, 2]
+        norms = jnp.maximum(jnp.linalg.norm(za, axis=-1) * jnp.linalg.norm(zb, axis=-1), 1e-9)
+        return jnp.arccos(jnp.clip(jnp.sum(za * zb, -1) / norms, -1.0, 1.0))
     angs = []
     for k in range(int(order)):
         a = 2.0 * np.pi * k / order
@@ -362,9 +363,6 @@ def select_smooth(T_c, iou_c, found, weight: float, penalty=None, order: int = 0
     if penalty is not None:
         u = u - penalty
     R = jnp.where(finite[..., None, None], T_c[..., :3, :3], jnp.eye(3, dtype=T_c.dtype))
-    if order == 0:  # unit z axes (a candidate's rotation may be slightly off orthonormal)
-        z = R[..., :, 2] / jnp.maximum(jnp.linalg.norm(R[..., :, 2], axis=-1, keepdims=True), 1e-9)
-        R = R.at[..., :, 2].set(z)
     turn = _turn_angle(R[:-1, :, None], R[1:, None, :], order)  # (T-1, C_prev, C)
     seen = jnp.any(found, -1)
     link = (seen[:-1] & seen[1:]).astype(jnp.float32)[:, None, None]
