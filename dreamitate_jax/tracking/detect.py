@@ -161,8 +161,12 @@ def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.n
     bg = _check_image(background, "background image")
     if img.shape != bg.shape:
         raise ValueError(f"foreground: image {img.shape} and background {bg.shape} differ in shape")
-    d = cv2.absdiff(img, bg)
-    diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) > cfg.diff_thresh
+    H, W = img.shape[:2]
+    # changed: any channel differs by more than diff_thresh. Each channel thresholded to 0 / 255,
+    # then "any of three" as a grey conversion (>= 0.114 * 255 where one channel is set); ~5x
+    # faster than numpy's maximum over the channels on a 768x448 frame
+    thr = cv2.threshold(cv2.absdiff(img, bg).reshape(H, W * 3), cfg.diff_thresh, 255, cv2.THRESH_BINARY)[1]
+    diff = cv2.cvtColor(thr.reshape(H, W, 3), cv2.COLOR_RGB2GRAY) > 0
     # the shadow test only where the image changed (a few % of the pixels): numpy's reductions
     # over a trailing axis of 3 made this 90% of the detection time on whole frames
     idx = np.flatnonzero(diff)
@@ -181,20 +185,62 @@ def _kernel(px: int):
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1)) if px > 0 else None
 
 
+def _reach(cfg: DetectConfig) -> int:
+    """How far (px) any output of :func:`_detect_in` can lie from the foreground, plus how far
+    any of its morphological steps looks: a crop this much larger than the foreground's box
+    gives exactly the whole frame's result (every mask is empty outside the foreground's box
+    grown by the dilations, and no erosion near the crop's edge then sees a set pixel)."""
+    grow = 2 + max(cfg.skin_dilate, 0) + 2 + max(cfg.rim_px, 0)  # skin: open, dilate; near-hand; rim
+    look = 2 * max(cfg.open_px // 2, 1) + 2 * (cfg.close_px // 2) + 2 * 1  # opening, closing, skin opening
+    return 2 * (grow + look) + 2
+
+
 def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None,
-                cfg: DetectConfig = DetectConfig()) -> Detection:
+                cfg: DetectConfig = DetectConfig(), crop: bool = True) -> Detection:
     """Detect the tool in ``img (H, W, 3) uint8 RGB`` (see the module docstring).
 
     ``background`` is the empty scene (``None``: colour segmentation only, needs ``tool_rgb``).
+    With a background, everything after the foreground test runs on the foreground's bounding
+    box grown by :func:`_reach` (``crop``; the result is the same as on the whole frame, which
+    ``crop=False`` computes: the tool and the hand are a small part of a 768x448 frame).
     """
     img = _check_image(img, "detect_tool image")
     if background is None and tool_rgb is None:
         raise ValueError("detect_tool: needs a background image, a tool_rgb, or both")
     H, W = img.shape[:2]
-    cand = np.ones((H, W), bool) if background is None else foreground_mask(img, background, cfg)
-    fg = cand.copy()
+    if background is None:
+        return _detect_in(img, None, tool_rgb, cfg)
+    fg = foreground_mask(img, background, cfg)
+    if not crop:
+        return _detect_in(img, fg, tool_rgb, cfg)
+    x, y, w, h = cv2.boundingRect(fg.view(np.uint8))
+    if w == 0:  # nothing changed: nothing found
+        z = np.zeros((H, W), bool)
+        return Detection(mask=z, ignore=z.copy(), bbox=_centre_box(W, H), found=False, accent=z.copy())
+    r = _reach(cfg)
+    x0, y0, x1, y1 = max(x - r, 0), max(y - r, 0), min(x + w + r, W), min(y + h + r, H)
+    d = _detect_in(np.ascontiguousarray(img[y0:y1, x0:x1]), np.ascontiguousarray(fg[y0:y1, x0:x1]), tool_rgb, cfg)
+
+    def paste(m):
+        out = np.zeros((H, W), bool)
+        out[y0:y1, x0:x1] = m
+        return out
+
+    bbox = d.bbox + np.array([x0, y0, x0, y0], np.float32) if d.found else _centre_box(W, H)
+    return Detection(mask=paste(d.mask), ignore=paste(d.ignore), bbox=bbox, found=d.found, accent=paste(d.accent))
+
+
+def _centre_box(W: int, H: int) -> np.ndarray:
+    return np.array([W / 2 - 0.5, H / 2 - 0.5, W / 2 + 0.5, H / 2 + 0.5], np.float32)
+
+
+def _detect_in(img, fg, tool_rgb, cfg: DetectConfig) -> Detection:
+    """:func:`detect_tool` after the foreground test: ``fg`` its mask, or None without a
+    background (every pixel a candidate)."""
+    H, W = img.shape[:2]
+    cand = np.ones((H, W), bool) if fg is None else fg.copy()
     skin = skin_mask(img, cfg)
-    if background is not None:
+    if fg is not None:
         skin &= fg  # only moving skin is a hand (wooden tables are skin-coloured too)
     hsv = None
     colours = None if tool_rgb is None else tool_colours(tool_rgb)
@@ -249,11 +295,11 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
     accent = np.zeros((H, W), bool)
     if colours is not None and len(colours) > 1:
         accent = color_mask(img, colours[1:], cfg, hsv) & ~mask
-        if background is not None:
+        if fg is not None:
             accent &= fg
         if remove_skin:
             accent &= ~skin
-    if background is not None:
+    if fg is not None:
         ignore = fg & ~mask
         if cfg.rim_px > 0 and found:
             # the tool's own anti-aliased rim -- pixels next to the mask that changed but fail the
@@ -270,7 +316,7 @@ def detect_tool(img, background=None, tool_rgb: Optional[Sequence[float]] = None
         x, y, w, h = cv2.boundingRect(m8)  # of the nonzero pixels
         bbox = np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
     else:
-        bbox = np.array([W / 2 - 0.5, H / 2 - 0.5, W / 2 + 0.5, H / 2 + 0.5], np.float32)
+        bbox = _centre_box(W, H)
     return Detection(mask=mask, ignore=ignore, bbox=bbox, found=found, accent=accent)
 
 

@@ -220,3 +220,35 @@ def test_deep_shade_keeps_the_tools_saturation_a_mixed_rim_does_not():
     # colour segmentation alone (no background) follows the same rule
     cm = color_mask(img, tuple(YELLOW))
     assert cm[inner_b].mean() > 0.97 and cm[(cov == 0)].mean() < 0.01
+
+
+def test_the_foreground_crop_changes_nothing():
+    """``detect_tool`` runs everything after the foreground test on the foreground's box grown by
+    the morphology's reach; the result must be the whole frame's bit for bit: the synthetic
+    scenes (with and without a tool colour, a skin-coloured table), a tool cut by the image's
+    edge, two blobs far apart (one crop spans both), a frame changed everywhere, an unchanged
+    frame, and coarser morphology."""
+    img, bg, _, _ = _scene()
+    img_s, bg_s, _, _ = _scene(skin_table=True)
+    far = img.copy()
+    far[5:20, 180:195] = TOOL_RGB  # a second blob in the far corner
+    yellow, bg_y, _, _, _ = _two_face_tool(0.3, [[41, 56], [121, 50], [122, 60], [42, 66]], hand=((60, 50), (12, 9)))
+    cases = [(img, bg), (img_s, bg_s), (np.roll(img, 150, axis=1), bg), (np.roll(img, -45, axis=0), bg),
+             (far, bg), (yellow, bg_y), (255 - bg, bg), (bg.copy(), bg)]
+    cfgs = [DetectConfig(), DetectConfig(open_px=7, close_px=9, skin_dilate=4, rim_px=2)]
+    for cfg in cfgs:
+        for k, (im, b) in enumerate(cases):
+            for rgb in (None, TOOL_RGB, YELLOW):
+                a = detect_tool(im, b, rgb, cfg)
+                ref = detect_tool(im, b, rgb, cfg, crop=False)
+                for name, x, y in zip(a._fields, a, ref):
+                    assert np.array_equal(x, y), (k, rgb, name)
+    # not vacuous: the tool is found, and the crop (clipped to the frame) is smaller than the frame
+    from dreamitate_jax.tracking.detect import _reach, foreground_mask
+
+    a = detect_tool(img, bg, TOOL_RGB)
+    assert a.found and a.mask.sum() > 500
+    x, y, w, h = cv2.boundingRect(foreground_mask(img, bg).view(np.uint8))
+    r = _reach(DetectConfig())
+    crop = (min(x + w + r, W) - max(x - r, 0)) * (min(y + h + r, H) - max(y - r, 0))
+    assert crop < 0.85 * W * H, crop
