@@ -161,12 +161,8 @@ def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.n
     bg = _check_image(background, "background image")
     if img.shape != bg.shape:
         raise ValueError(f"foreground: image {img.shape} and background {bg.shape} differ in shape")
-    H, W = img.shape[:2]
-    # changed: any channel differs by more than diff_thresh. Each channel thresholded to 0 / 255,
-    # then "any of three" as a grey conversion (>= 0.114 * 255 where one channel is set); ~5x
-    # faster than numpy's maximum over the channels on a 768x448 frame
-    thr = cv2.threshold(cv2.absdiff(img, bg).reshape(H, W * 3), cfg.diff_thresh, 255, cv2.THRESH_BINARY)[1]
-    diff = cv2.cvtColor(thr.reshape(H, W, 3), cv2.COLOR_RGB2GRAY) > 0
+    d = cv2.absdiff(img, bg)
+    diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) > cfg.diff_thresh
     # the shadow test only where the image changed (a few % of the pixels): numpy's reductions
     # over a trailing axis of 3 made this 90% of the detection time on whole frames
     idx = np.flatnonzero(diff)
