@@ -39,3 +39,24 @@ try:  # the PyTorch references run far faster single-threaded on this 2-core mac
     torch.set_num_threads(1)
 except ImportError:
     pass
+
+
+# The suite is CPU-bound on the 2-core machine (`make test`: -n 2 --dist loadfile
+# --no-loadscope-reorder: each module runs whole on one worker, handed out in collection order;
+# xdist's own reorder sorts by the number of tests, which put a one-test 80-s module last). The
+# longest modules go first, so that the last ones to start are short and the two workers end
+# together (longest-first scheduling). Cold
+# durations measured on 2026-12-20 (session 29), longest first; a module not listed keeps its
+# place after these, and a stale list only costs balance, never a test.
+LONGEST_FIRST = [
+    "tests/video/test_checkpoint.py", "tests/policy/test_dreamitate.py", "tests/video/test_train_vae.py",
+    "tests/tracking/test_track.py", "tests/policy/test_diffusion_policy.py", "tests/policy/test_dp_train.py",
+    "tests/policy/test_dreamitate_random_model.py", "tests/video/test_sharding.py", "tests/sim/test_execute.py",
+    "tests/sim/test_ik.py", "tests/test_geometry.py", "tests/video/test_unet.py", "tests/video/test_pipeline.py",
+    "tests/video/test_train_small_push.py", "tests/tracking/test_raster.py", "tests/test_collect.py",
+]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {m: i for i, m in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(it.nodeid.split("::")[0], len(rank)))  # stable: the rest keep their order
