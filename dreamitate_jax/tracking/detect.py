@@ -165,12 +165,14 @@ def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.n
     diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) > cfg.diff_thresh
     # the shadow test only where the image changed (a few % of the pixels): numpy's reductions
     # over a trailing axis of 3 made this 90% of the detection time on whole frames
+    # (channels first: sums and maxima over a trailing axis of 3 were 3x slower; the same values)
     idx = np.flatnonzero(diff)
-    a = img.reshape(-1, 3)[idx].astype(np.float32)
-    b = bg.reshape(-1, 3)[idx].astype(np.float32)
-    sa, sb = a.sum(-1) + 1.0, b.sum(-1) + 1.0
+    a = img.reshape(-1, 3)[idx].astype(np.float32).T  # (3, N)
+    b = bg.reshape(-1, 3)[idx].astype(np.float32).T
+    sa, sb = a[0] + a[1] + a[2] + 1.0, b[0] + b[1] + b[2] + 1.0
     ratio = sa / sb
-    chroma = np.abs(a / sa[:, None] - b / sb[:, None]).max(-1)
+    c = np.abs(a / sa - b / sb)
+    chroma = np.maximum(np.maximum(c[0], c[1]), c[2])
     shadow = (ratio >= cfg.shadow_lo) & (ratio <= cfg.shadow_hi) & (chroma <= cfg.shadow_chroma)
     out = diff.reshape(-1).copy()
     out[idx[shadow]] = False
