@@ -45,9 +45,9 @@ except ImportError:
 # --no-loadscope-reorder: each module runs whole on one worker, handed out in collection order;
 # xdist's own reorder sorts by the number of tests, which put a one-test 80-s module last). The
 # longest modules go first, so that the last ones to start are short and the two workers end
-# together (longest-first scheduling). Cold
-# durations measured on 2026-12-20 (session 29), longest first; a module not listed keeps its
-# place after these, and a stale list only costs balance, never a test.
+# together (longest-first scheduling). Cold durations measured on 2026-12-20 (session 29),
+# longest first; a module not listed keeps its place after these, and a stale list only costs
+# balance, never a test.
 LONGEST_FIRST = [
     "tests/video/test_checkpoint.py", "tests/policy/test_dreamitate.py", "tests/video/test_train_vae.py",
     "tests/tracking/test_track.py", "tests/policy/test_diffusion_policy.py", "tests/policy/test_dp_train.py",

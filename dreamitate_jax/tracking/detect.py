@@ -163,9 +163,8 @@ def foreground_mask(img, background, cfg: DetectConfig = DetectConfig()) -> np.n
         raise ValueError(f"foreground: image {img.shape} and background {bg.shape} differ in shape")
     d = cv2.absdiff(img, bg)
     diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) > cfg.diff_thresh
-    # the shadow test only where the image changed (a few % of the pixels): numpy's reductions
-    # over a trailing axis of 3 made this 90% of the detection time on whole frames
-    # (channels first: sums and maxima over a trailing axis of 3 were 3x slower; the same values)
+    # the shadow test only where the image changed (a few % of the pixels), channels first:
+    # numpy's sums and maxima over a trailing axis of 3 were 3x slower (the same values)
     idx = np.flatnonzero(diff)
     a = img.reshape(-1, 3)[idx].astype(np.float32).T  # (3, N)
     b = bg.reshape(-1, 3)[idx].astype(np.float32).T
