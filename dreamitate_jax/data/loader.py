@@ -48,7 +48,8 @@ class Batch(NamedTuple):
     frames (B, 25, H, W, 3) uint8, cond_images (B, 2, H, W, 3) uint8, view (B, 25) int32,
     source_index (B, 25) int32, time_s (B, 25) float32, valid (B, 25) bool, fps_id (B,) int32,
     motion_bucket_id (B,) int32, K (B, 2, 3, 3) float32, T_world_cam (B, 2, 4, 4) float32,
-    episode_index (B,) int32, clip_start_s (B,) float32 (the clip's start in its episode),
+    clip_index (B,) int32 (the clip's number in ``ClipLoader.clips``), episode_index (B,) int32,
+    clip_start_s (B,) float32 (the clip's start in its episode),
     epoch (B,) int32, and with ``with_poses`` tool_T_cam1
     (B, 25, K, 4, 4) float32.
     """
@@ -315,6 +316,7 @@ class ClipLoader:
         else:
             clip_list = [self.load_clip(int(i)) for i in idx]
         arrays = collate(clip_list, self.with_poses)
+        arrays["clip_index"] = np.asarray(idx, np.int32)
         arrays["episode_index"] = np.asarray([self.clips[int(i)][0] for i in idx], np.int32)
         arrays["clip_start_s"] = np.asarray([self.clips[int(i)][1] for i in idx], np.float32)
         arrays["epoch"] = epochs

@@ -209,7 +209,9 @@ def train(data, out, cfg: dp.DPConfig, *, steps: int, batch: int = 64, lr: float
 
     tx, step_fn = _jitted_step(cfg, float(lr), int(steps), int(warmup))
     sched = dp.lr_schedule(lr, steps, warmup)
-    state = dp.init_train_state(cfg, jax.random.PRNGKey(seed), tx)
+    # committed to the device, as a restored state is: the step then compiles once per process
+    # for a fresh and a resumed run alike (an uncommitted state compiled it a second time)
+    state = jax.device_put(dp.init_train_state(cfg, jax.random.PRNGKey(seed), tx), jax.devices()[0])
     ck = Checkpointer(out / "checkpoints", every=every, keep=keep, async_save=False)
     start = 0
     if ck.latest_step() is not None:

@@ -16,6 +16,11 @@ What one step computes (Dreamitate's released ``basile_svd_finetune.yaml``, i.e.
 5. :func:`.edm.edm_loss` (one log-normal sigma per clip, v-scaling EDM preconditioning);
 6. gradients **only of the trainable params**, global-norm clipping, Adam(W), optional EMA.
 
+Step 1's encoder output (the posterior's mean and log-variance) never changes for a clip,
+so ``dreamitate train-video`` keeps it per clip in a :class:`LatentCache` and hands the step
+``latent_mean`` / ``latent_logvar`` in place of the frames after a clip's first draw (the
+posterior sample and the rest of steps 1-4 stay per step).
+
 Steps 1-4 run outside ``value_and_grad`` (nothing is differentiated through the frozen
 encoders) and the UNet's params are split into two trees, ``state.params`` (trainable) and
 ``state.frozen`` (the rest, plus VAE and embedder): gradients, the gradient norm, Adam's
@@ -85,6 +90,8 @@ __all__ = [
     "abstract_train_state",
     "step_key",
     "encode_batch",
+    "encode_clip_latents",
+    "LatentCache",
     "make_loss_fn",
     "make_train_step",
     "ema_decay_at",
@@ -466,32 +473,54 @@ def _encode_frames(vae_params, vcfg, frames, chunk):
     return rs(mean), rs(logvar)
 
 
+def encode_clip_latents(vae_params, vcfg, frames, chunk=None):
+    """The frozen VAE's posterior of whole clips: ``frames (B, T, H, W, 3)`` (uint8, or floats
+    in [-1, 1]) -> ``(mean, logvar)`` each ``(B, T, h, w, C)``, ``chunk`` frames at a time."""
+    f = _unit(frames)
+    b, t = f.shape[:2]
+    mean, logvar = _encode_frames(vae_params, vcfg, f.reshape((b * t,) + f.shape[2:]), chunk)
+    return mean.reshape((b, t) + mean.shape[1:]), logvar.reshape((b, t) + logvar.shape[1:])
+
+
 def encode_batch(params, pcfg, tcfg: TrainConfig, batch: Mapping[str, Any], key):
     """Frozen encoders: a loader batch -> ``(x0, cond)`` for :func:`.edm.edm_loss`.
 
     params: pipeline params (or at least "vae", and "embedder" unless it is trained).
-    batch: frames (B, T, H, W, 3) uint8, cond_images (B, 2, H, W, 3) uint8, view (B, T) int,
-    fps_id (B,), motion_bucket_id (B,).
+    batch: frames (B, T, H, W, 3) uint8 -- or, in their place, the VAE posterior of those
+    frames as ``latent_mean`` / ``latent_logvar`` (B, T, h, w, C) (:class:`LatentCache`) --,
+    cond_images (B, 2, H, W, 3) uint8, view (B, T) int, fps_id (B,), motion_bucket_id (B,).
     Returns x0 (B, T, h, w, C) scaled latents and :class:`.edm.Conditioning` (concat
     (B, T, h, w, C), context (B, T, L, D) -- or, when the embedder is trained, its CFG keep
     mask (B, T, 1, 1) and the loss computes the tokens -- added_time_ids (B, 3)), CFG
     dropout applied.
     The returned arrays carry ``stop_gradient``.
     """
-    for k in ("frames", "cond_images", "view", "fps_id", "motion_bucket_id"):
+    cached = "latent_mean" in batch
+    for k in ("latent_mean", "latent_logvar") if cached else ("frames",):
         if k not in batch:
             raise ValueError(f"batch: missing {k!r} (have {sorted(batch)})")
-    frames = _unit(batch["frames"])
+    for k in ("cond_images", "view", "fps_id", "motion_bucket_id"):
+        if k not in batch:
+            raise ValueError(f"batch: missing {k!r} (have {sorted(batch)})")
     cond_images = _unit(batch["cond_images"])
-    if frames.ndim != 5 or cond_images.ndim != 5 or cond_images.shape[1] < 1:
-        raise ValueError(f"batch: frames {frames.shape} / cond_images {cond_images.shape} must be (B, T|V, H, W, 3)")
-    b, t, h, w, _ = frames.shape
-    nv = cond_images.shape[1]
-    k_lat, k_aug, k_drop = jax.random.split(key, 3)
     vcfg = pcfg.vae
-    mean, logvar = _encode_frames(params["vae"], vcfg, frames.reshape(b * t, h, w, 3), tcfg.vae_encode_chunk)
+    if cached:
+        mean = jnp.asarray(batch["latent_mean"], jnp.float32)
+        logvar = jnp.asarray(batch["latent_logvar"], jnp.float32)
+    else:
+        frames = jnp.asarray(batch["frames"])
+        if frames.ndim != 5:
+            raise ValueError(f"batch: frames {frames.shape} must be (B, T, H, W, 3)")
+    if (mean.ndim if cached else 5) != 5 or cond_images.ndim != 5 or cond_images.shape[1] < 1:
+        raise ValueError(f"batch: frames / latents {(mean if cached else frames).shape} and cond_images "
+                         f"{cond_images.shape} must be (B, T|V, H, W, C)")
+    b, nv, h, w = cond_images.shape[:4]
+    k_lat, k_aug, k_drop = jax.random.split(key, 3)
+    if not cached:
+        mean, logvar = encode_clip_latents(params["vae"], vcfg, frames, tcfg.vae_encode_chunk)
+    t = mean.shape[1]
     z = vae_lib.posterior_sample(k_lat, mean, logvar) if tcfg.sample_latents else mean
-    x0 = vae_lib.to_diffusion_latent(z, vcfg).reshape((b, t) + z.shape[1:])
+    x0 = vae_lib.to_diffusion_latent(z, vcfg)
 
     cond_flat = cond_images.reshape(b * nv, h, w, 3)
     aug = edm.noise_augment(k_aug, cond_flat, tcfg.edm.cond_aug)
@@ -519,6 +548,80 @@ def encode_batch(params, pcfg, tcfg: TrainConfig, batch: Mapping[str, Any], key)
     cond = edm.Conditioning(concat.astype(jnp.float32), ctx.astype(jnp.float32), ids)
     cond = edm.conditioning_dropout(k_drop, cond, tcfg.edm.ucg_rate_context, tcfg.edm.ucg_rate_concat)
     return jax.lax.stop_gradient(x0.astype(jnp.float32)), jax.tree_util.tree_map(jax.lax.stop_gradient, cond)
+
+
+class LatentCache:
+    """The frozen VAE's posterior (mean, log-variance) of each training clip, encoded the first
+    time the clip is drawn and kept on the host, so that later steps skip the VAE encoder.
+
+    The VAE is frozen and the clips are not augmented (``dreamitate_jax.data``: a clip is a
+    pure function of its episode and start), so a clip's latents never change; only the
+    posterior *sample* and the noise-augmented conditioning frames are drawn anew each step
+    (:func:`encode_batch` does both from the cached posterior). Clips are encoded one at a
+    time inside one program (``lax.map``), so a clip's latents do not depend on the batch it
+    first came in: a resumed run rebuilds the cache to the same values.
+
+    ``batch(vae_params, arrays) -> dict`` returns the step's model batch (``frames`` replaced
+    by ``latent_mean`` / ``latent_logvar``) from a loader batch (its ``clip_index`` names the
+    clips). At most ``max_bytes`` are kept; a clip that does not fit is encoded again each
+    time it is drawn (``stats()`` counts them). One process only (a multi-host run gathers no
+    latents to its hosts; leave the cache off there).
+    """
+
+    def __init__(self, pcfg, tcfg: TrainConfig, max_bytes: float = 8e9):
+        if max_bytes < 0:
+            raise ValueError(f"LatentCache: max_bytes must be >= 0, got {max_bytes}")
+        vcfg, chunk = pcfg.vae, tcfg.vae_encode_chunk
+
+        def encode(vae_params, frames):  # (B, T, H, W, 3) uint8, one clip at a time
+            one = lambda f: encode_clip_latents(vae_params, vcfg, f[None], chunk)  # noqa: E731
+            mean, logvar = jax.lax.map(one, frames)
+            return mean[:, 0], logvar[:, 0]
+
+        self._encode = jax.jit(encode)
+        self.max_bytes = float(max_bytes)
+        self._store: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.nbytes = 0
+        self.hits = self.misses = self.overflow = 0
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+    def stats(self) -> dict:
+        return dict(clips=len(self._store), mbytes=self.nbytes / 1e6, hits=self.hits, misses=self.misses,
+                    overflow=self.overflow)
+
+    def latents(self, vae_params, arrays: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, logvar)`` float32 ``(B, T, h, w, C)`` of the batch's clips."""
+        if "clip_index" not in arrays or "frames" not in arrays:
+            raise ValueError(f"LatentCache: the batch needs 'clip_index' and 'frames' (have {sorted(arrays)})")
+        ids = [int(i) for i in np.asarray(arrays["clip_index"]).reshape(-1)]
+        todo = [j for j, c in enumerate(ids) if c not in self._store]
+        fresh = {}
+        if todo:
+            # the missing clips, padded to the batch's size with its first (one program shape)
+            pick = np.asarray(todo + [todo[0]] * (len(ids) - len(todo)))
+            m, lv = jax.device_get(self._encode(vae_params, np.asarray(arrays["frames"])[pick]))
+            for n, j in enumerate(todo):
+                fresh[ids[j]] = (np.asarray(m[n], np.float32), np.asarray(lv[n], np.float32))
+        self.hits += len(ids) - len(todo)
+        self.misses += len(todo)
+        for c, (m1, lv1) in fresh.items():
+            size = m1.nbytes + lv1.nbytes
+            if self.nbytes + size <= self.max_bytes:
+                self._store[c] = (m1, lv1)
+                self.nbytes += size
+            else:
+                self.overflow += 1
+        get = lambda c: self._store[c] if c in self._store else fresh[c]  # noqa: E731
+        return (np.stack([get(c)[0] for c in ids]), np.stack([get(c)[1] for c in ids]))
+
+    def batch(self, vae_params, arrays: Mapping[str, Any]) -> dict:
+        """The train step's batch: ``arrays``' model entries with the frames' cached latents."""
+        mean, logvar = self.latents(vae_params, arrays)
+        out = {k: arrays[k] for k in ("cond_images", "view", "fps_id", "motion_bucket_id")}
+        out["latent_mean"], out["latent_logvar"] = mean, logvar
+        return out
 
 
 def _unet_cfg(pcfg, tcfg: TrainConfig):

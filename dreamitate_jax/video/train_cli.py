@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="clip-decoding threads")
     p.add_argument("--prefetch", type=int, default=2)
     p.add_argument("--cache-dir", default=None, help="cache packed clips as .npz here")
+    p.add_argument("--latent-cache-gb", type=float, default=8.0,
+                   help="keep the frozen VAE's latents of each clip after its first encode, up to this many GB "
+                        "of host memory, so later steps skip the VAE encoder (0: off; one process only)")
     p.add_argument("--compilation-cache", default=None, help="JAX persistent compilation cache folder")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--sync-checkpoints", action="store_true", help="write checkpoints synchronously")
@@ -378,6 +381,11 @@ def main(argv=None) -> int:
         start_step=loader_step, max_steps=loader_step + (tcfg.steps - start), prefetch=args.prefetch,
         workers=args.workers, cache_dir=args.cache_dir,
     )
+    lcache = None
+    if args.latent_cache_gb > 0 and jax.process_count() == 1:
+        lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
+    elif args.latent_cache_gb > 0 and is_main:
+        print("latent cache: off (several processes)", flush=True)
     bar = None
     if is_main and not args.no_progress:
         from tqdm import tqdm
@@ -394,7 +402,8 @@ def main(argv=None) -> int:
     try:
         for batch in loader:
             arrays = batch.arrays
-            gb = S.shard_batch(S.model_batch(arrays), mesh)
+            mb = lcache.batch(state.frozen["vae"], arrays) if lcache is not None else S.model_batch(arrays)
+            gb = S.shard_batch(mb, mesh)
             state, metrics = step_fn(state, gb, T.step_key(state))
             step += 1
             clips_since += tcfg.batch_size
@@ -446,6 +455,10 @@ def main(argv=None) -> int:
             bar.close()
         if writer is not None:
             writer.close()
+    if is_main and lcache is not None:
+        st = lcache.stats()
+        print(f"latent cache: {st['clips']} clips ({st['mbytes']:.0f} MB), {st['hits']} clips read from it, "
+              f"{st['misses']} encoded" + (f", {st['overflow']} did not fit" if st["overflow"] else ""), flush=True)
     if is_main:
         print(f"{'stopped' if stopped_early else 'done'}: step {step}, checkpoints {saved} in {out / 'checkpoints'}",
               flush=True)

@@ -275,6 +275,9 @@ def train_vae(loader, vcfg: vae_lib.VAEConfig, cfg: VAETrainConfig, key, *, max_
             fr0 = frame_window(first.arrays["frames"], cfg.max_frames, start)  # the frames step `start` trains on
             p0 = _center_jit(state.params, vcfg, jnp.asarray(fr0), cfg.decode_chunk)
             state = init_vae_state(vcfg, k_init, cfg, p0)
+        # committed to the device, as a restored state is: the step compiles once per process for
+        # a fresh and a resumed run alike (an uncommitted state compiled it a second time)
+        state = jax.device_put(state, jax.devices()[0])
     step_fn = _step_for(vcfg, cfg)
     t0 = t_saved = time.time()
     hist, held = [], []

@@ -54,29 +54,30 @@ def test_batches_are_a_pure_function_of_seed_and_step():
 
 
 def test_interrupted_training_resumes_to_the_uninterrupted_params_and_exports(tmp_path):
-    """A run cut after its step-60 checkpoint and resumed ends with the params of an uninterrupted
-    run, whose loss falls (test_diffusion_policy checks what a trained denoiser recovers)."""
+    """A run cut after its step-15 checkpoint and resumed ends with the params of an uninterrupted
+    run (that training lowers the loss and what a trained denoiser recovers is
+    test_diffusion_policy's: here the steps only have to move the params)."""
     _write_episodes(tmp_path / "data")
     cfg = _cfg()
-    kw = dict(steps=120, batch=6, lr=5e-3, warmup=10, every=60, log_every=10, progress=False)
+    kw = dict(steps=30, batch=6, lr=5e-3, warmup=5, every=15, log_every=5, progress=False)
     full_log = []
     full = dp_train.train(tmp_path / "data", tmp_path / "full", cfg, **kw, log=full_log.append)
     losses = [float(m.split("loss ")[1].split(",")[0]) for m in full_log if ": loss " in m]
-    assert len(losses) == 12 and np.mean(losses[-3:]) < 0.75 * np.mean(losses[:2]), losses
+    assert len(losses) == 6 and np.all(np.isfinite(losses)), losses
 
     class Stop(Exception):
         pass
 
-    def stop_at_3(msg):
-        if "step 60:" in msg:
+    def stop_at_15(msg):
+        if "step 15:" in msg:
             raise Stop
 
     with pytest.raises(Stop):
-        dp_train.train(tmp_path / "data", tmp_path / "cut", cfg, **kw, log=stop_at_3)
+        dp_train.train(tmp_path / "data", tmp_path / "cut", cfg, **kw, log=stop_at_15)
     assert not (tmp_path / "cut" / "policy").exists()
     lines = []
     cut = dp_train.train(tmp_path / "data", tmp_path / "cut", cfg, **kw, log=lines.append)
-    assert any("resumed at step 60" in m for m in lines)
+    assert any("resumed at step 15" in m for m in lines)
     c1, p1, n1, i1 = dp.load_policy(full)
     c2, p2, n2, i2 = dp.load_policy(cut)
     assert c1 == c2 == cfg and i1 == i2 and i1["tool"] == "pusher" and i1["task"] == "push_shape"
@@ -87,6 +88,17 @@ def test_interrupted_training_resumes_to_the_uninterrupted_params_and_exports(tm
     for k in f1:
         np.testing.assert_array_equal(np.asarray(f1[k]), np.asarray(f2[k]), err_msg=k)
     np.testing.assert_array_equal(n1.lo, n2.lo)
+    # not vacuous: steps 16-30 moved the (EMA) params away from those of the step-15 checkpoint
+    import jax
+
+    from dreamitate_jax.video.checkpoint import Checkpointer
+
+    tx, _ = dp_train._jitted_step(cfg, 5e-3, 30, 5)
+    ck = Checkpointer(tmp_path / "cut" / "checkpoints", every=15, keep=2, async_save=False)
+    at15, _ = ck.restore(dp.init_train_state(cfg, jax.random.PRNGKey(1), tx), step=15)
+    ck.close()
+    f15 = flatten_params(jax.device_get(at15.ema_params))
+    assert sum(not np.allclose(np.asarray(f15[k]), np.asarray(f1[k])) for k in f1) > len(f1) // 2
     # the normaliser covers the dataset's actions
     acts = np.asarray(dp.encode_poses(dp_train.load_dataset(tmp_path / "data", cfg).T_cam1_tool))
     np.testing.assert_allclose(n1.lo, acts.reshape(-1, 9).min(0), atol=1e-6)

@@ -232,3 +232,60 @@ def test_ema_decay_warms_up_then_holds():
     assert w < 1e-3 and 0.999 ** 1000 > 0.36
     with pytest.raises(ValueError, match="no EMA"):
         T.ema_decay_at(T.TrainConfig(ema_decay=None), 0)
+
+
+# --------------------------------------------------------------------------- the latent cache
+
+
+def test_latent_cache_matches_encoding_in_the_step_and_is_batch_independent():
+    """The cached path (frames -> LatentCache -> latent_mean / latent_logvar) gives the step the
+    same x0 and conditioning as encoding the frames inside it; a clip's latents do not depend on
+    the batch it first came in; a full cache still answers (and counts the overflow)."""
+    pcfg = _script().model_config("tiny", 8, 8)
+    tcfg = T.TrainConfig(width=8, height=8, batch_size=2, trainable="all")
+    from dreamitate_jax.video.pipeline import init_pipeline_params
+
+    state = T.init_train_state(init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1))
+    rng = np.random.default_rng(0)
+    clips = rng.integers(0, 256, (4, 25, 8, 8, 3), dtype=np.uint8)
+
+    def loader_batch(ids):
+        return {"frames": clips[ids], "cond_images": clips[ids][:, [0, 13]], "clip_index": np.asarray(ids, np.int32),
+                "view": np.tile((np.arange(25) >= 13).astype(np.int32), (len(ids), 1)),
+                "fps_id": np.full(len(ids), 5, np.int32), "motion_bucket_id": np.full(len(ids), 200, np.int32)}
+
+    cache = T.LatentCache(pcfg, tcfg)
+    enc = jax.jit(lambda fr, b, k: T.encode_batch(fr, pcfg, tcfg, b, k))
+    key = jax.random.PRNGKey(7)
+    a = loader_batch([3, 1])
+    cb = cache.batch(state.frozen["vae"], a)
+    h, c = 8 // pcfg.vae.downsample_factor, pcfg.vae.latent_channels
+    assert "frames" not in cb and cb["latent_mean"].shape == (2, 25, h, h, c)
+    assert cache.stats() == dict(clips=2, mbytes=pytest.approx(2 * 2 * 25 * h * h * c * 4 / 1e6),
+                                 hits=0, misses=2, overflow=0)
+    x0_f, cond_f = enc(state.frozen, {k: a[k] for k in ("frames", "cond_images", "view", "fps_id", "motion_bucket_id")}, key)
+    x0_c, cond_c = enc(state.frozen, cb, key)
+    np.testing.assert_allclose(np.asarray(x0_c), np.asarray(x0_f), rtol=1e-5, atol=1e-5)
+    for f, c in zip(cond_f, cond_c):
+        np.testing.assert_allclose(np.asarray(c), np.asarray(f), rtol=1e-5, atol=1e-5)
+    assert float(jnp.std(x0_f)) > 0.05  # not a vacuous comparison
+
+    # clip 3 again, now second in a batch with a new clip: read from the cache, bit for bit the
+    # same as encoding it in this batch from scratch
+    b = loader_batch([0, 3])
+    mean_b, logvar_b = cache.latents(state.frozen["vae"], b)
+    assert cache.stats()["hits"] == 1 and cache.stats()["misses"] == 3
+    np.testing.assert_array_equal(mean_b[1], cb["latent_mean"][0])
+    fresh = T.LatentCache(pcfg, tcfg)
+    mean_f, logvar_f = fresh.latents(state.frozen["vae"], b)
+    np.testing.assert_array_equal(mean_f, mean_b)
+    np.testing.assert_array_equal(logvar_f, logvar_b)
+
+    # a cache with no room: the same answers, nothing kept
+    full = T.LatentCache(pcfg, tcfg, max_bytes=0)
+    np.testing.assert_array_equal(full.latents(state.frozen["vae"], b)[0], mean_b)
+    assert full.stats()["clips"] == 0 and full.stats()["overflow"] == 2
+    with pytest.raises(ValueError, match="clip_index"):
+        cache.latents(state.frozen["vae"], {"frames": clips[:2]})
+    with pytest.raises(ValueError, match="max_bytes"):
+        T.LatentCache(pcfg, tcfg, max_bytes=-1)
