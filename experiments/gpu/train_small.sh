@@ -2,6 +2,7 @@
 # Train the small push-shape model on data/push_ov in one bounded GPU job (P5) and leave the
 # exported pack in $RUN/pack (plus a copy split into 15 MB parts: pack.tar.aa, ...).
 #   TOTAL=530 VAE_S=110 bash experiments/gpu/train_small.sh
+# LC_BENCH=1: benchmarks/latent_cache.py first (its time comes out of TOTAL)
 # VAE_FIRST=1 RUN=runs/vae_run: continue RUN/vae_ckpt for VAE_S s, then the UNet in what is left
 # COMMON: arguments of both calls (e.g. --config tiny); EXTRA: of the UNet call only
 # Training (the UNet on the shipped VAE) and the P5 generations in one call (carry data/push_ov_192,
@@ -10,6 +11,12 @@
 #     EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae" bash experiments/gpu/train_small.sh; \
 #   CK=runs/gpu1/pack P7=0 bash experiments/gpu/evaluate_small.sh
 cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
+if [ -n "$LC_BENCH" ]; then
+  # first the latent cache's gain on this GPU (benchmarks/latent_cache.py, <= 110 s), then the
+  # training in what is left of TOTAL
+  timeout -s INT 110 python3 benchmarks/latent_cache.py --json "$OUT/latent_cache.jsonl" 2>&1 | tee "$OUT/latent_cache.log" | tail -4
+  TOTAL=$(( ${TOTAL:-530} - $(elapsed) )); T0=$(date +%s)
+fi
 DATA=${DATA:-data/push_ov}
 echo "episodes: $(ls "$DATA" | wc -l)"
 RUN=${RUN:-/tmp/push_small}
