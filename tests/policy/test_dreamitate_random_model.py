@@ -27,8 +27,13 @@ def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
 
     W, H = 48, 32
     pcfg = model_config("tiny", W, H)
-    # jitted init (one XLA program instead of op-by-op dispatch; the weights are just random)
-    params = jax.jit(pl.init_pipeline_params, static_argnums=0)(pcfg, jax.random.PRNGKey(0))
+    # jitted init (one XLA program instead of op-by-op dispatch; the weights are just random),
+    # compiled with most optimisations off (10 -> 3 s; the module's marker is for the tracker)
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        params = jax.jit(pl.init_pipeline_params, static_argnums=0)(pcfg, jax.random.PRNGKey(0))
+    finally:
+        jax.config.update("jax_disable_most_optimizations", False)
     cfg = dp.PolicyConfig(width=W, height=H, num_steps=2, samples=1)
     tc = TrackConfig(refine=RefineConfig(coarse_size=16, fine_size=24, n_hypotheses=32, top_k=1, coarse_iters=2,
                                          fine_iters=2), coarse_faces=60, fine_faces=80, joint_top_k=0, joint_iters=2)
