@@ -13,6 +13,11 @@ Appendix A per task (768x448, lr 1e-5, batch 4, 16384 / 17408 steps, fps 5-6, mo
 200) for ``--config svd``; ``small`` (192x112, trained from scratch with its small image
 encoder) and ``tiny`` (tests) configs share the code path.
 
+The frozen VAE encodes a clip's frames the first time the clip is drawn; its latents are then
+kept in host memory (``--latent-cache-gb``, :class:`..train.LatentCache`) and the later steps
+skip the encoder. This is exact: the clips are not augmented, and a resumed run encodes them
+again to the same values.
+
 Examples::
 
     dreamitate train-video --task push_shape --config svd --init SVD_XT_DIR \\
