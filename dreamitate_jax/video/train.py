@@ -73,6 +73,7 @@ from flax import traverse_util
 from . import edm
 from . import embedder as emb_lib
 from . import vae as vae_lib
+from .sharding import MODEL_BATCH_KEYS
 
 __all__ = [
     "TRAINABLE",
@@ -473,6 +474,9 @@ def _encode_frames(vae_params, vcfg, frames, chunk):
     return rs(mean), rs(logvar)
 
 
+_COND_KEYS = tuple(k for k in MODEL_BATCH_KEYS if k != "frames")  # what the step reads besides the frames
+
+
 def encode_clip_latents(vae_params, vcfg, frames, chunk=None):
     """The frozen VAE's posterior of whole clips: ``frames (B, T, H, W, 3)`` (uint8, or floats
     in [-1, 1]) -> ``(mean, logvar)`` each ``(B, T, h, w, C)``, ``chunk`` frames at a time."""
@@ -496,28 +500,27 @@ def encode_batch(params, pcfg, tcfg: TrainConfig, batch: Mapping[str, Any], key)
     The returned arrays carry ``stop_gradient``.
     """
     cached = "latent_mean" in batch
-    for k in ("latent_mean", "latent_logvar") if cached else ("frames",):
-        if k not in batch:
-            raise ValueError(f"batch: missing {k!r} (have {sorted(batch)})")
-    for k in ("cond_images", "view", "fps_id", "motion_bucket_id"):
+    need = (("latent_mean", "latent_logvar") if cached else ("frames",)) + _COND_KEYS
+    for k in need:
         if k not in batch:
             raise ValueError(f"batch: missing {k!r} (have {sorted(batch)})")
     cond_images = _unit(batch["cond_images"])
+    if cond_images.ndim != 5 or cond_images.shape[1] < 1:
+        raise ValueError(f"batch: cond_images {cond_images.shape} must be (B, V, H, W, 3)")
     vcfg = pcfg.vae
     if cached:
         mean = jnp.asarray(batch["latent_mean"], jnp.float32)
         logvar = jnp.asarray(batch["latent_logvar"], jnp.float32)
+        if mean.ndim != 5 or logvar.shape != mean.shape:
+            raise ValueError(f"batch: latent_mean {mean.shape} / latent_logvar {logvar.shape} must both be "
+                             "(B, T, h, w, C)")
     else:
         frames = jnp.asarray(batch["frames"])
         if frames.ndim != 5:
             raise ValueError(f"batch: frames {frames.shape} must be (B, T, H, W, 3)")
-    if (mean.ndim if cached else 5) != 5 or cond_images.ndim != 5 or cond_images.shape[1] < 1:
-        raise ValueError(f"batch: frames / latents {(mean if cached else frames).shape} and cond_images "
-                         f"{cond_images.shape} must be (B, T|V, H, W, C)")
+        mean, logvar = encode_clip_latents(params["vae"], vcfg, frames, tcfg.vae_encode_chunk)
     b, nv, h, w = cond_images.shape[:4]
     k_lat, k_aug, k_drop = jax.random.split(key, 3)
-    if not cached:
-        mean, logvar = encode_clip_latents(params["vae"], vcfg, frames, tcfg.vae_encode_chunk)
     t = mean.shape[1]
     z = vae_lib.posterior_sample(k_lat, mean, logvar) if tcfg.sample_latents else mean
     x0 = vae_lib.to_diffusion_latent(z, vcfg)
@@ -619,7 +622,7 @@ class LatentCache:
     def batch(self, vae_params, arrays: Mapping[str, Any]) -> dict:
         """The train step's batch: ``arrays``' model entries with the frames' cached latents."""
         mean, logvar = self.latents(vae_params, arrays)
-        out = {k: arrays[k] for k in ("cond_images", "view", "fps_id", "motion_bucket_id")}
+        out = {k: arrays[k] for k in _COND_KEYS}
         out["latent_mean"], out["latent_logvar"] = mean, logvar
         return out
 

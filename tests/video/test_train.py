@@ -289,3 +289,5 @@ def test_latent_cache_matches_encoding_in_the_step_and_is_batch_independent():
         cache.latents(state.frozen["vae"], {"frames": clips[:2]})
     with pytest.raises(ValueError, match="max_bytes"):
         T.LatentCache(pcfg, tcfg, max_bytes=-1)
+    with pytest.raises(ValueError, match="latent_logvar"):
+        T.encode_batch(state.frozen, pcfg, tcfg, dict(cb, latent_logvar=cb["latent_logvar"][:, :3]), key)
