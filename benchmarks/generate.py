@@ -72,6 +72,15 @@ def main(argv=None):
         cfg = pl.PipelineConfig(unet_lib.UNetConfig.svd_xt(dtype=bf16, param_dtype=bf16), dataclasses.replace(vae_lib.VAEConfig.svd(), dtype=bf16),
                                 dataclasses.replace(emb_lib.CLIPVisionConfig.vit_h14(), dtype=bf16), decode_chunk=a.decode_chunk)
         h, w = 448, 768
+    torch_rec = None
+    if a.torch:
+        # diffusers first, before JAX touches the GPU: JAX's allocator takes 75% of the card's
+        # memory at its first use and keeps it (the other order ran out of memory on an H100)
+        try:
+            torch_rec = bench_torch_pipeline(cfg, h, w, a.steps, a.iters, a.decode_chunk)
+        except Exception as e:  # noqa: BLE001 -- reported, ours is still timed
+            torch_rec = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+            print(f"diffusers pipeline failed: {torch_rec['error']}", flush=True)
     t0 = time.perf_counter()
     # Random weights drawn on the host (kernels ~ N(0, 1/fan_in), biases 0, norm scales 1, mixers
     # 0.5): compiling a device-side initialiser of 2.2e9 params takes minutes on XLA:GPU.
@@ -100,12 +109,12 @@ def main(argv=None):
            "guidance": a.guidance, "decode_chunk": a.decode_chunk, "init_s": round(t_init, 2), "first_call_s": round(t_compile, 2),
            "generate_s_median": round(med, 4), "generate_s_all": [round(t, 4) for t in times],
            "output_shape": list(out.shape), "output_dtype": str(out.dtype)}
-    if a.torch:
-        del params, out
-        rec["torch"] = bench_torch_pipeline(cfg, h, w, a.steps, a.iters, a.decode_chunk)
-        rec["speedup_vs_diffusers"] = round(rec["torch"]["generate_s_median"] / med, 3)
+    if torch_rec is not None:
+        rec["torch"] = torch_rec
+        if "generate_s_median" in torch_rec:
+            rec["speedup_vs_diffusers"] = round(torch_rec["generate_s_median"] / med, 3)
     print(json.dumps(rec))
-    if a.torch:
+    if "speedup_vs_diffusers" in rec:
         t = rec["torch"]
         print(f"diffusers pipeline: {t['generate_s_median']:.3f} s median over {a.iters} (first call "
               f"{t['first_call_s']:.1f} s); ours {rec['speedup_vs_diffusers']:.2f}x faster")

@@ -56,7 +56,7 @@ def bench_c(mj, d, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def bench_mjx(mj, d, n: int, steps: int, reps: int = 3):
+def bench_mjx(mj, d, n: int, steps: int, reps: int = 3, rep_cap_s: float = 15.0):
     mx = mjx.put_model(mj, impl="jax")
     dx = mjx.put_data(mj, d, impl="jax")
     key = jax.random.PRNGKey(0)
@@ -83,9 +83,12 @@ def bench_mjx(mj, d, n: int, steps: int, reps: int = 3):
         t = time.perf_counter()
         out = rollout(out)
         jax.block_until_ready(out.qpos)
-        rates.append(n * steps / (time.perf_counter() - t))
+        dt = time.perf_counter() - t
+        rates.append(n * steps / dt)
+        if dt > rep_cap_s:  # a slow scene at a large N: one timed rollout is the figure (reps says so)
+            break
     ok = bool(jnp.all(jnp.isfinite(out.qpos)))
-    return compile_s, max(rates), float(np.median(rates)), ok
+    return compile_s, max(rates), float(np.median(rates)), ok, len(rates)
 
 
 def main(argv=None):
@@ -95,6 +98,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=500, help="physics steps per MJX rollout")
     ap.add_argument("--c-steps", type=int, default=5000)
     ap.add_argument("--reps", type=int, default=3, help="timed MJX rollouts per N (best and median reported)")
+    ap.add_argument("--rep-cap-s", type=float, default=15.0,
+                    help="stop the timed rollouts of an N after one that took longer than this")
     ap.add_argument("--opt", nargs="*", default=[], metavar="NAME=VALUE",
                     help="override MjModel.opt fields (e.g. ls_iterations=20 iterations=50)")
     ap.add_argument("--small", action="store_true", help="CPU smoke run (N = 8, 20 steps)")
@@ -120,8 +125,13 @@ def main(argv=None):
                               nbody=mj.nbody, ngeom=mj.ngeom, nv=mj.nv, **opts)), flush=True)
         for n in a.batch:
             mj, d = _scene(task, opt)
-            comp, best, med, ok = bench_mjx(mj, d, n, a.steps, a.reps)
-            print(json.dumps(dict(task=task, backend="mjx", device=dev, n=n, steps=a.steps, reps=a.reps,
+            try:
+                comp, best, med, ok, reps = bench_mjx(mj, d, n, a.steps, a.reps, a.rep_cap_s)
+            except Exception as e:  # noqa: BLE001 -- e.g. out of device memory at a large N: say so, go on
+                print(json.dumps(dict(task=task, backend="mjx", device=dev, n=n, steps=a.steps,
+                                      error=f"{type(e).__name__}: {str(e)[:300]}")), flush=True)
+                continue
+            print(json.dumps(dict(task=task, backend="mjx", device=dev, n=n, steps=a.steps, reps=reps,
                                   compile_s=round(comp, 2), steps_per_s=round(best, 1),
                                   steps_per_s_median=round(med, 1), finite=ok, **opts)), flush=True)
 

@@ -33,8 +33,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import flax.linen as nn  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dreamitate_jax.video import unet as unet_mod  # noqa: E402
 from dreamitate_jax.video import weights  # noqa: E402
 from dreamitate_jax.video.unet import (  # noqa: E402
     SpatioTemporalUNet, UNetConfig, count_params, init_params, param_shapes)
@@ -61,12 +63,16 @@ def parse_args(argv=None):
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also write a jax.profiler trace of 3 of our steps to DIR (TensorBoard / Perfetto)")
     ap.add_argument("--fast-norm", action="store_true", help="UNetConfig.fast_norm (one-pass GroupNorm variance)")
-    ap.add_argument("--temporal-conv", default="conv", choices=["conv", "matmul"], help="UNetConfig.temporal_conv")
+    ap.add_argument("--temporal-conv", choices=["conv2d", "conv", "matmul"], default="conv2d",
+                    help="UNetConfig.temporal_conv")
     ap.add_argument("--variants", nargs="*", default=[], metavar="V",
-                    help="also time ours with these UNetConfig variants in the same run: fast_norm, matmul, "
-                         "fast_norm+matmul, xla_attention")
+                    help="also time ours with these variants in the same run, parts joined by '+': fast_norm, "
+                         "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
+                         "before), xla_short_attn (XLA attention for key sequences < 64)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
+    ap.add_argument("--hlo-out", default=None, metavar="PATH",
+                    help="write our compiled step's optimised HLO text (gzip) to PATH, to map profile kernels to ops")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "unet_step.jsonl"))
     return ap.parse_args(argv)
 
@@ -177,6 +183,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     compiled = step.lower(params, *xs).compile()
     compile_s = time.perf_counter() - t0
+    if args.hlo_out:
+        import gzip
+        with gzip.open(args.hlo_out, "wt") as f:
+            f.write(compiled.as_text())
+        print(f"optimised HLO written to {args.hlo_out}", flush=True)
     flops = None
     try:  # count attention in XLA form (cuDNN custom calls are not costed)
         ca = jax.jit(lambda p, x, t, c, a: SpatioTemporalUNet(dataclasses.replace(cfg, attention_impl="xla")).apply(
@@ -193,6 +204,10 @@ def main(argv=None):
             for _ in range(3):
                 compiled(params, *xs).block_until_ready()
         print(f"profile written to {args.profile}", flush=True)
+        import glob
+        import shutil
+        for f in sorted(glob.glob(os.path.join(args.profile, "**", "perfetto_trace.json.gz"), recursive=True))[-1:]:
+            shutil.copy(f, os.path.join(args.profile, "perfetto_trace.json.gz"))  # a shallow copy to fetch
         if args.profile_top:
             _print_top_kernels(args.profile, args.profile_top, steps=3)
     print(f"ours (jax jit, {args.dtype}, attention={args.attention}): {ours_ms:.2f} ms/step "
@@ -207,14 +222,29 @@ def main(argv=None):
                 kw["fast_norm"] = True
             elif part == "matmul":
                 kw["temporal_conv"] = "matmul"
+            elif part == "conv2d":
+                kw["temporal_conv"] = "conv2d"
+            elif part == "conv3d":  # the temporal convs as 3-D convolutions (the default before session 31)
+                kw["temporal_conv"] = "conv"
             elif part == "xla_attention":
                 kw["attention_impl"] = "xla"
+            elif part in ("erfc_gelu", "xla_short_attn"):
+                pass  # module-level switches, set while this variant is traced (below)
             else:
                 raise SystemExit(f"--variants: unknown part {part!r}")
         vstep = jax.jit(lambda p, x, t, c, a, m=SpatioTemporalUNet(dataclasses.replace(cfg, **kw)):
                         m.apply({"params": p}, x, t, c, a))
+        parts = v.split("+")
+        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN)
+        if "erfc_gelu" in parts:  # the GEGLU's GELU as before session 31 (nn.gelu, through erfc)
+            unet_mod.gelu_exact = lambda g: nn.gelu(g.astype(jnp.float32), approximate=False)
+        if "xla_short_attn" in parts:  # XLA attention for the temporal (T-long) sequences
+            unet_mod.CUDNN_MIN_KV_LEN = 64
         t0 = time.perf_counter()
-        vc = vstep.lower(params, *xs).compile()
+        try:
+            vc = vstep.lower(params, *xs).compile()
+        finally:
+            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN = saved
         vcs = time.perf_counter() - t0
         v_ms, v_all = _median_ms(lambda: vc(params, *xs), args.iters, args.warmup, lambda o: o.block_until_ready())
         v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))
@@ -230,6 +260,7 @@ def main(argv=None):
         ours_ms=round(ours_ms, 3), ours_ms_all=[round(t, 3) for t in ours_all], ours_compile_s=round(compile_s, 1),
         flops_per_step=flops, ours_tflops=round(flops / ours_ms / 1e9, 2) if flops else None,
         fast_norm=cfg.fast_norm, temporal_conv=cfg.temporal_conv, variants=variants,
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
     )
 
     # ---- diffusers --------------------------------------------------------------------------

@@ -106,6 +106,8 @@ class UNetConfig:
       fast_norm: GroupNorm variance as E[x^2] - E[x]^2 in one pass over x (fp32; flax's
         ``use_fast_variance``) instead of the two-pass E[(x - mean)^2].
       temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
+        "conv2d" (default) -- as 2-D (3, 1) convolutions of the (B, T, H*W, C) view, channels
+        last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
         "matmul" -- as three (C_in x C_out) matmuls over frame-shifted inputs summed in fp32
         (same params, same result).
     """
@@ -131,7 +133,7 @@ class UNetConfig:
     remat: bool = False
     attention_impl: str | None = "auto"
     fast_norm: bool = False
-    temporal_conv: str = "conv"
+    temporal_conv: str = "conv2d"
 
     def __post_init__(self):
         n = len(self.block_out_channels)
@@ -167,8 +169,9 @@ class UNetConfig:
             raise ValueError(
                 f"UNetConfig.temporal_context: {self.temporal_context!r}, expected one of {_TEMPORAL_CONTEXT_MODES}"
             )
-        if self.temporal_conv not in ("conv", "matmul"):
-            raise ValueError(f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv' or 'matmul'")
+        if self.temporal_conv not in ("conv", "conv2d", "matmul"):
+            raise ValueError(
+                f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d' or 'matmul'")
         if self.attention_impl not in _ATTENTION_IMPLS:
             raise ValueError(f"UNetConfig.attention_impl: {self.attention_impl!r}, expected one of {_ATTENTION_IMPLS}")
         for name in ("dtype", "param_dtype"):
@@ -355,13 +358,19 @@ def _upsample_nearest(x, size: tuple[int, int]):
     return jnp.take(jnp.take(x, ih, axis=2), iw, axis=3)
 
 
-def _resolve_attention_impl(impl: str | None, dtype, head_dim: int) -> str:
+# "auto" attention keeps XLA's for key sequences shorter than this (the temporal attention
+# attends over T = 14-25 frames; cuDNN's flash kernels tile keys by 64-128). 0: cuDNN for all.
+CUDNN_MIN_KV_LEN = 0
+
+
+def _resolve_attention_impl(impl: str | None, dtype, head_dim: int, kv_len: int = 1 << 30) -> str:
     if impl in ("xla", "cudnn"):
         return impl
     # None / "auto": cuDNN flash attention where it applies, else XLA. (jax's own
     # implementation=None currently always means XLA.)
     if (
         jax.default_backend() == "gpu"
+        and kv_len >= CUDNN_MIN_KV_LEN
         and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
         and head_dim % 8 == 0
         and head_dim <= 128
@@ -448,7 +457,7 @@ class TemporalResnetBlock(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     fast_norm: bool = False
-    temporal_conv: str = "conv"
+    temporal_conv: str = "conv2d"
 
     @nn.compact
     def __call__(self, x, temb):
@@ -457,6 +466,8 @@ class TemporalResnetBlock(nn.Module):
         def conv(feats, k, name):
             if k == 3 and self.temporal_conv == "matmul":
                 return _TemporalConv3(feats, self.dtype, self.param_dtype, name=name)
+            if k == 3 and self.temporal_conv == "conv2d":
+                return TemporalConv2D(feats, self.dtype, self.param_dtype, name=name)
             return nn.Conv(feats, (k, 1, 1), padding=((k // 2, k // 2), (0, 0), (0, 0)), dtype=self.dtype,
                            param_dtype=self.param_dtype, name=name)
 
@@ -492,6 +503,30 @@ class _TemporalConv3(nn.Module):
         return (y + b.astype(jnp.float32)).astype(self.dtype)
 
 
+class TemporalConv2D(nn.Module):
+    """A 3x1x1 convolution along T (padding 1) as a 2-D (3, 1) convolution of the
+    (B, T, H*W, C) view, channels last; the same result as ``nn.Conv(features, (3, 1, 1))``
+    and the same params (``kernel (3, 1, 1, C_in, C_out)``, ``bias``). XLA's GPU layout
+    assignment puts the 3-D form channels first (``bf012``), and cuDNN then transposed the
+    activations in and out of each temporal conv of the SVD UNet: ~7 ms of transposes in a
+    118.7-ms step on an H100; the step took 111.3 ms this way against 119.3 in the same run
+    (benchmarks/RESULTS.md). Used by the UNet and the VAE's temporal decoder."""
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):  # (B, T, H, W, C_in) -> (B, T, H, W, C_out)
+        B, T, H, W, C = x.shape
+        k = self.param("kernel", nn.initializers.lecun_normal(), (3, 1, 1, C, self.features), self.param_dtype)
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype).reshape(B, T, H * W, C), k.reshape(3, 1, C, self.features).astype(self.dtype),
+            window_strides=(1, 1), padding=((1, 1), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return (y + b.astype(self.dtype)).reshape(B, T, H, W, self.features)
+
+
 class SpatioTemporalResBlock(nn.Module):
     """diffusers ``SpatioTemporalResBlock``: spatial block, temporal block, alpha mix."""
 
@@ -501,7 +536,7 @@ class SpatioTemporalResBlock(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     fast_norm: bool = False
-    temporal_conv: str = "conv"
+    temporal_conv: str = "conv2d"
 
     @nn.compact
     def __call__(self, x, temb):  # x (B,T,H,W,Cin), temb (B, D) -> (B,T,H,W,Cout)
@@ -547,7 +582,7 @@ class Attention(nn.Module):
             q4 = q.reshape(n, Sq, self.heads, self.dim_head)
             k4 = k.reshape(n, Sk, self.heads, self.dim_head)
             v4 = v.reshape(n, Sk, self.heads, self.dim_head)
-            impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head)
+            impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head, Sk)
             try:
                 o = jax.nn.dot_product_attention(q4, k4, v4, implementation=impl)
             except NotImplementedError:
@@ -569,7 +604,18 @@ class GEGLU(nn.Module):
     def __call__(self, x):
         h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
         h, gate = jnp.split(h, 2, axis=-1)
-        return h * nn.gelu(gate, approximate=False)
+        return (h.astype(jnp.float32) * gelu_exact(gate)).astype(self.dtype)
+
+
+def gelu_exact(x):
+    """The exact (erf) GELU, x * (1 + erf(x / sqrt 2)) / 2, in fp32 (torch's formula).
+
+    ``nn.gelu(approximate=False)`` computes the same through ``erfc``, which XLA expands into
+    both of its branches (a polynomial and an exp-based tail) at every element: on an H100 the
+    GEGLU elementwise kernels of the full SVD step took ~15 ms of 123 (benchmarks/RESULTS.md).
+    ``erf`` is a single rational approximation, so the kernel is bound by memory instead."""
+    x = x.astype(jnp.float32)
+    return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(0.7071067811865476)))
 
 
 class FeedForward(nn.Module):

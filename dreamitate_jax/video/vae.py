@@ -43,6 +43,7 @@ import flax.linen as nn
 import numpy as np
 
 from . import weights as W
+from .unet import TemporalConv2D
 
 __all__ = [
     "VAEConfig",
@@ -189,8 +190,9 @@ class TemporalResnetBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         def conv(feats, k, name):
-            pad = ((k // 2, k // 2), (0, 0), (0, 0))
-            return nn.Conv(feats, (k, 1, 1), padding=pad, dtype=self.cfg.dtype, name=name)
+            if k == 3:  # (3, 1, 1) along T, channels last (unet.TemporalConv2D)
+                return TemporalConv2D(feats, dtype=self.cfg.dtype, name=name)
+            return nn.Conv(feats, (k, 1, 1), dtype=self.cfg.dtype, name=name)
 
         h = nn.silu(_gn(self.cfg, self.eps, "norm1")(x))
         h = conv(self.out_channels, 3, "conv1")(h)
@@ -383,9 +385,7 @@ class TemporalDecoder(nn.Module):
             x = UpBlockTemporalDecoder(cfg, ch, i < len(rev) - 1, name=f"up_blocks_{i}")(x)
         y = nn.silu(_gn(cfg, 1e-6, "conv_norm_out")(flat(x)))
         y = unflat(_conv(cfg, cfg.out_channels, 3, "conv_out")(y))
-        return nn.Conv(
-            cfg.out_channels, (3, 1, 1), padding=((1, 1), (0, 0), (0, 0)), dtype=cfg.dtype, name="time_conv_out"
-        )(y)
+        return TemporalConv2D(cfg.out_channels, dtype=cfg.dtype, name="time_conv_out")(y)
 
 
 class AutoencoderKLTemporalDecoder(nn.Module):

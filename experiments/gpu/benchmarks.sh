@@ -12,13 +12,18 @@ for stage in ${STAGES:-track sim train unet}; do
     # the shipped push-shape options beside the earlier 20 line-search iterations, same machine
     simls) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200 --c-steps 500 --opt ls_iterations=20";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
+    # every task scene at the issue's three sizes (scooping, the slowest, last: lines stream)
+    # scooping alone (its contact cap, scooping.MAX_CONTACTS), shorter rollouts: the slowest scene
+    simscoop) cmd="python3 benchmarks/sim_throughput.py --tasks scooping --batch 1024 4096 16384 --steps 100 --reps 2";;
+    simsweep) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape sweeping rotation scooping --batch 1024 4096 16384 --steps 200";;
     ik) cmd="python3 benchmarks/ik_trajectory.py --batch 4096";;  # trajectory IK: compile, one, vmapped over trials
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
     gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
     unetq) cmd="python3 benchmarks/unet_step.py --skip-torch --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours: default vs both variants
     unetd) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours (default, both variants) vs diffusers eager
-    unetv) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm matmul fast_norm+matmul --profile /tmp/unet_prof --profile-top 25 --out $OUT/unet_step.jsonl";;
+    unetv) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants conv3d erfc_gelu+conv3d fast_norm fast_norm+xla_short_attn --profile $OUT/unet_prof --profile-top 40 --hlo-out $OUT/unet_hlo.txt.gz --out $OUT/unet_step.jsonl";;
+    unetflags) cmd="bash experiments/gpu/unet_flags.sh";;  # ours under XLA flag sets (Triton GEMM fusion, cuBLASLt)
     *) echo "unknown stage $stage"; continue;;
   esac
   echo "== $stage at $(elapsed) s: $cmd" | tee -a "$OUT/bench.log"

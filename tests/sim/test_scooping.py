@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
 from dreamitate_jax.sim import execute as ex
 from dreamitate_jax.sim import tools
@@ -90,6 +91,50 @@ def test_expert_scoop_transfers_and_shifted_fails():
     bad_traj[:, 0, 3] += 0.15  # the same scoop 15 cm beside the full bowl
     bad, _ = _run_expert(m, sc, h, bad_traj)
     assert not bool(bad["success"])
+
+
+def test_mjx_contact_cap_keeps_every_contact(monkeypatch):
+    """MJX keeps the MAX_CONTACTS most penetrating contacts per condim group (scooping.OPTION_XML).
+    During a scripted scoop MuJoCo C (which ignores the cap) never has more than half that many of
+    one condim at once, and at its most crowded state every contact C finds is among MJX's capped
+    contacts, at the same depth."""
+    sc = so.make_scene(jax.random.PRNGKey(4), "test")
+    m = sc.compile()
+    h = ex.arm_handles(m, sc)
+    most = {"n": -1}
+    step = mujoco.mj_step
+
+    def recording_step(mm, dd):
+        step(mm, dd)
+        dims = dd.contact.dim[:dd.ncon]
+        worst = max((int((dims == c).sum()) for c in np.unique(dims)), default=0)
+        assert worst <= so.MAX_CONTACTS // 2, worst
+        if dd.ncon > most["n"]:
+            most.update(n=dd.ncon, qpos=dd.qpos.copy())
+
+    monkeypatch.setattr(mujoco, "mj_step", recording_step)
+    met, _ = _run_expert(m, sc, h, so.expert_trajectory(sc.meta))
+    monkeypatch.undo()
+    assert bool(met["success"]) and most["n"] >= 20  # beans on the bowl's floor at least
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = most["qpos"]
+    mujoco.mj_forward(m, d)
+    ref = {}
+    for c in d.contact[:d.ncon]:
+        pair = tuple(sorted((int(c.geom1), int(c.geom2))))
+        ref[pair] = min(ref.get(pair, np.inf), float(c.dist))
+    mx, dx = mjx.put_model(m, impl="jax"), mjx.put_data(m, d, impl="jax")
+    con = jax.jit(lambda dx: mjx.collision(mx, mjx.kinematics(mx, dx))._impl.contact)(dx)
+    dist, geom = np.asarray(con.dist), np.asarray(con.geom)
+    assert dist.shape == (2 * so.MAX_CONTACTS,)  # two condim groups (beans' 6, the rest 3), capped
+    got = {}
+    for g, x in zip(geom.tolist(), dist.tolist()):
+        pair = tuple(sorted(g))
+        got[pair] = min(got.get(pair, np.inf), x)
+    for pair, x in ref.items():
+        assert pair in got, (pair, x)
+        assert abs(got[pair] - x) < 2e-5, (pair, got[pair], x)
 
 
 def test_bowl_hues_keep_away_from_the_scooper():

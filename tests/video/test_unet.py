@@ -12,6 +12,7 @@ import dataclasses
 import functools
 
 import jax
+import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -172,15 +173,30 @@ def test_per_frame_temporal_mode_odd_size_remat_parity(ref):
 
 
 @pytest.mark.parity
-def test_fast_norm_and_matmul_temporal_conv_parity(ref):
-    """The speed variants (one-pass GroupNorm variance, the 3x1x1 temporal convs as matmuls)
-    load the same weights and still match diffusers."""
+@pytest.mark.parametrize("temporal_conv", ["matmul", "conv"])
+def test_fast_norm_and_temporal_conv_variants_parity(ref, temporal_conv):
+    """The speed variants (one-pass GroupNorm variance, the 3x1x1 temporal convs as matmuls or
+    as 3-D convs, the form before TemporalConv2D) load the same weights and still match
+    diffusers."""
     model, d, _, _ = ref
-    cfg, params = weights.load_unet(d, fast_norm=True, temporal_conv="matmul")
+    cfg, params = weights.load_unet(d, fast_norm=True, temporal_conv=temporal_conv)
     x, ts, ctx, ids = _inputs(np.random.default_rng(4), B=1, T=5, H=8, W=8, L=3, D=32, per_frame=False)
     want = _torch_ref(model, x, ts, ctx, ids)
     got = _ours(cfg, params, x, ts, ctx, ids)
     assert _rel(got, want) <= 1e-4, _rel(got, want)
+
+
+def test_gelu_exact_matches_torch_and_erfc_form():
+    """The GEGLU's GELU (erf form, fp32) is torch's exact GELU and flax's erfc form to float
+    rounding, over the range where GELU is neither 0 nor x."""
+    torch = pytest.importorskip("torch")
+    from dreamitate_jax.video.unet import gelu_exact
+    x = np.linspace(-8, 8, 20001, dtype=np.float32)
+    got = np.asarray(gelu_exact(jnp.asarray(x)))
+    want = torch.nn.functional.gelu(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(got, np.asarray(nn.gelu(jnp.asarray(x), approximate=False)), rtol=0, atol=2e-6)
+    assert gelu_exact(jnp.asarray(x, jnp.bfloat16)).dtype == jnp.float32
 
 
 def test_svd_param_count():

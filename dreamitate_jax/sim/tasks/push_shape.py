@@ -50,7 +50,7 @@ UR5E_BASE = scenes.yaw_pose(0.0, 0.45, 0.0, -math.pi / 2)
 # 10 is enough: the robot's replay of 32 test demonstrations (C) ended bit-identical in 30 and
 # within 0.005 IoU in the other 2 (mean 0.8123 -> 0.8121; 8: 22 identical, 0.023; 6: one off by
 # 0.95), and 8 MJX executions of expert pushes ended within 0.42 mm (2026-12-17).  The other
-# tasks keep ``scenes.DEFAULT_OPTION``.
+# tasks keep ``scenes.DEFAULT_OPTION`` (scooping adds MJX's contact cap to it).
 OPTION_XML = (
     '<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10" solver="Newton" '
     'iterations="20" ls_iterations="10"><flag eulerdamp="disable"/></option>'

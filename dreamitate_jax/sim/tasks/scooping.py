@@ -23,7 +23,8 @@ from dreamitate_jax.sim import scenes, tools
 from dreamitate_jax.sim.tasks.sweeping import TEST_DISTRACTORS, TRAIN_DISTRACTORS, _distractor_xml, _sample_points
 
 __all__ = ["N_PARTICLES", "PARTICLE_R", "BOWL_SEGMENTS", "TRAIN_BOWLS", "TEST_BOWLS", "TRAIN_COLOURS",
-           "TEST_COLOURS", "BOWL_HUE_MARGIN", "XARM_BASE", "BEAN_SOLREF", "make_scene", "in_bowl", "metric", "expert_trajectory",
+           "TEST_COLOURS", "BOWL_HUE_MARGIN", "XARM_BASE", "BEAN_SOLREF", "MAX_CONTACTS", "OPTION_XML", "make_scene",
+           "in_bowl", "metric", "expert_trajectory",
            "scoop_R", "scoop_pose", "plan_scoop", "bezier_path", "SCOOP_TIP_LOCAL", "ROUTES", "HEADING_RANGE",
            "heading_window", "roll_blend"]
 
@@ -36,6 +37,15 @@ WALL = 0.006  # wall thickness
 # back wall by a quick tilt or carry sinks through it; 0.004 s is twice the 2 ms timestep
 BEAN_SOLREF = (0.004, 1.0)
 XARM_BASE = scenes.yaw_pose(0.0, 0.42, 0.0, -math.pi / 2)
+# MJX allocates a contact slot for every geom pair that could touch: 750 of the beans' condim-6
+# contacts (10 constraint rows each under pyramidal cones) and 372 others, 8,988 rows of a
+# 127-dof Jacobian per scene -- 18 GB at 4096 scenes, out of memory on an 80 GB card, and 1024
+# scenes stepping slower than one C thread.  The scripted scoops of 4 scenes (train and test)
+# never had more than 42 contacts of a bean and 2 others at once (MuJoCo C), so MJX keeps the
+# MAX_CONTACTS most penetrating contacts per condim group (its ``max_contact_points``; the C
+# simulator ignores it): 3x the most seen, 1,792 rows.
+MAX_CONTACTS = 128
+OPTION_XML = scenes.DEFAULT_OPTION + f'<custom><numeric name="max_contact_points" data="{MAX_CONTACTS}"/></custom>'
 
 
 BOWL_HUE_MARGIN = 35.0
@@ -165,7 +175,8 @@ def make_scene(key, split: str = "train", rig: StereoRig | None = None) -> scene
         dis.append((p[0], p[1], *_distractor_extent(kind, size)))
     mount = scenes.ArmMount("xarm7", "scooper", "", XARM_BASE)
     rig = StereoRig.paper_default() if rig is None else rig
-    xml = scenes.build_scene_xml("scooping", [mount], "\n".join(rows), rig, light_xml=scenes.random_light(rng))
+    xml = scenes.build_scene_xml("scooping", [mount], "\n".join(rows), rig, light_xml=scenes.random_light(rng),
+                                 option_xml=OPTION_XML)
     # meta: bowl centres / inner radii / wall heights; distractors (D, 4): x, y, top height,
     # horizontal bounding radius
     meta = dict(full=np.asarray(full), empty=np.asarray(empty), r_full=r_full, h_full=h_full,

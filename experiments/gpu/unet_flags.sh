@@ -1,0 +1,18 @@
+#!/bin/bash
+# The UNet step (ours only) under several XLA_FLAGS sets, one process each (XLA reads its flags
+# once per process), default flags first as the same-machine reference. FLAGSETS overrides the
+# list (one set per line); arguments go to benchmarks/unet_step.py.
+cd "$(dirname "$0")/../.." || exit 1
+OUT=${OUT:-out/gpu}
+mkdir -p "$OUT"
+FLAGSETS=${FLAGSETS:-"
+--xla_gpu_triton_gemm_any=true
+--xla_gpu_enable_triton_gemm=false
+--xla_gpu_enable_cublaslt=true"}
+run() {
+  echo "== XLA_FLAGS='$1'"
+  env XLA_FLAGS="$1" python3 benchmarks/unet_step.py --skip-torch --out "$OUT/unet_flags.jsonl" "${@:2}" 2>&1 \
+    | grep -E '^\{|ms|rror' | tail -5
+}
+run "" "$@"
+while IFS= read -r f; do [ -n "$f" ] && run "$f" "$@"; done <<< "$FLAGSETS"
