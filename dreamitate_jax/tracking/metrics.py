@@ -7,7 +7,8 @@
   ``|(R_est x + t_est) - (R_gt x + t_gt)|``.
 * ``add_s`` (BOP ``adi``, the symmetric variant): mean over the ground-truth-transformed points of
   the distance to the *nearest* estimate-transformed point. BOP uses a KD-tree; here it is an
-  exact brute-force min in jnp, chunked over the query points so memory is ``chunk x N``.
+  exact brute-force min in jnp over explicit differences (no matmul, so no reduced-precision
+  dot on a GPU), chunked over the query points so memory is ``chunk x N x 3``.
 
 All take poses ``(..., 4, 4)`` (leading batch dims broadcast) and points ``(N, 3)`` in metres;
 ``add``/``add_s`` return metres.
@@ -52,16 +53,18 @@ def _adi_single(T_est, T_gt, pts, chunk):
     q = jnp.concatenate([pg, jnp.broadcast_to(pg[:1], (pad, 3))], 0).reshape(n_chunks, chunk, 3)
 
     def nearest(qc):
-        d2 = jnp.sum(qc * qc, -1)[:, None] - 2.0 * qc @ pe.T + jnp.sum(pe * pe, -1)[None]
-        # refine the argmin exactly (the expanded form loses precision for close points)
-        j = jnp.argmin(d2, -1)
-        return jnp.linalg.norm(qc - pe[j], axis=-1)
+        # squared distances from the differences themselves, not |q|^2 - 2 q.p + |p|^2: that form
+        # cancels catastrophically for points a metre from the camera, and its q.p is a matmul,
+        # which XLA runs in TF32 on recent NVIDIA GPUs (10-bit mantissa) -- on an H100 it put
+        # ADD-S at ~6 mm for poses 0.4 mm / 0.7 deg off (benchmarks/RESULTS.md, 2026-12-22)
+        d2 = jnp.sum(jnp.square(qc[:, None, :] - pe[None, :, :]), -1)  # (chunk, N), exact in f32
+        return jnp.sqrt(jnp.min(d2, -1))
 
     d = jax.lax.map(nearest, q).reshape(-1)[:N]
     return jnp.mean(d)
 
 
-def add_s(T_est, T_gt, pts, chunk: int = 1024):
+def add_s(T_est, T_gt, pts, chunk: int = 256):
     """BOP ``adi`` / ADD-S (metres): mean over ``T_gt``-transformed points of the distance to the
     nearest ``T_est``-transformed point, ``(...)``. Exact brute force, chunked over queries."""
     pts = jnp.asarray(pts, jnp.float32)

@@ -54,6 +54,27 @@ def test_add_and_adds_vs_scipy_kdtree():
     assert abs(float(e["re_deg"]) - np.degrees(0.7)) < 1e-3
 
 
+def test_adds_far_from_the_origin_vs_scipy_kdtree():
+    """ADD-S does not lose precision with the object far from the frame's origin (camera-frame
+    poses are ~1 m away; here up to 20 m, where |q|^2 - 2 q.p + |p|^2 in f32 is off by
+    centimetres), for a small error and for a symmetric flip of a box's samples."""
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-1, 1, size=(1200, 3)) * np.array([0.06, 0.03, 0.09])
+    for z in (0.8, 20.0):
+        Tg = np.eye(4)
+        Tg[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+        Tg[:3, 3] = [0.05, -0.02, z]
+        for dR in (Rotation.from_rotvec([0.0, 0.01, 0.0]), Rotation.from_rotvec([0.0, 0.0, np.pi])):
+            Te = Tg.copy()
+            Te[:3, :3] = Tg[:3, :3] @ dR.as_matrix()
+            Te[:3, 3] += 4e-4
+            s = float(add_s(jnp.asarray(Te, jnp.float32), jnp.asarray(Tg, jnp.float32), pts))
+            pe = pts @ Te[:3, :3].T + Te[:3, 3]
+            pg = pts @ Tg[:3, :3].T + Tg[:3, 3]
+            ref = cKDTree(pe).query(pg, k=1)[0].mean()
+            assert abs(s - ref) < 2e-5 + 1e-3 * ref, (z, s, ref)  # float32 coordinates at z: ulp ~ z * 6e-8
+
+
 def test_heading_error_of_an_axis_down_tool_vs_its_yaw():
     """A tool held axis-down (scipy: intrinsic Z then X by 180 deg) with yaw psi; the estimate
     has yaw psi + delta and a small tilt, which does not change the heading's angle much.
