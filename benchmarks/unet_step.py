@@ -68,7 +68,8 @@ def parse_args(argv=None):
     ap.add_argument("--variants", nargs="*", default=[], metavar="V",
                     help="also time ours with these variants in the same run, parts joined by '+': fast_norm, "
                          "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
-                         "before), xla_short_attn (XLA attention for key sequences < 64)")
+                         "before), xla_short_attn (XLA attention for key sequences < 64), fused_qkv (self-attention's "
+                         "q, k, v as one matmul)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
     ap.add_argument("--hlo-out", default=None, metavar="PATH",
@@ -228,23 +229,25 @@ def main(argv=None):
                 kw["temporal_conv"] = "conv"
             elif part == "xla_attention":
                 kw["attention_impl"] = "xla"
-            elif part in ("erfc_gelu", "xla_short_attn"):
+            elif part in ("erfc_gelu", "xla_short_attn", "fused_qkv"):
                 pass  # module-level switches, set while this variant is traced (below)
             else:
                 raise SystemExit(f"--variants: unknown part {part!r}")
         vstep = jax.jit(lambda p, x, t, c, a, m=SpatioTemporalUNet(dataclasses.replace(cfg, **kw)):
                         m.apply({"params": p}, x, t, c, a))
         parts = v.split("+")
-        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN)
+        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV)
         if "erfc_gelu" in parts:  # the GEGLU's GELU as before session 31 (nn.gelu, through erfc)
             unet_mod.gelu_exact = lambda g: nn.gelu(g.astype(jnp.float32), approximate=False)
         if "xla_short_attn" in parts:  # XLA attention for the temporal (T-long) sequences
             unet_mod.CUDNN_MIN_KV_LEN = 64
+        if "fused_qkv" in parts:  # self-attention's q, k, v as one matmul (unet.FUSED_QKV)
+            unet_mod.FUSED_QKV = True
         t0 = time.perf_counter()
         try:
             vc = vstep.lower(params, *xs).compile()
         finally:
-            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN = saved
+            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV = saved
         vcs = time.perf_counter() - t0
         v_ms, v_all = _median_ms(lambda: vc(params, *xs), args.iters, args.warmup, lambda o: o.block_until_ready())
         v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))

@@ -358,6 +358,13 @@ def _upsample_nearest(x, size: tuple[int, int]):
     return jnp.take(jnp.take(x, ih, axis=2), iw, axis=3)
 
 
+# Experimental, for benchmarks/unet_step.py (variant "fused_qkv"), not measured on a GPU yet:
+# self-attention's q, k and v as one matmul against the three kernels side by side. The params
+# stay ``to_q`` / ``to_k`` / ``to_v``. XLA's GPU dot merger leaves operands over 32 MB apart, so
+# at SVD's top level (134,400 tokens x 320 channels, 86 MB in bf16) each projection reads the
+# activations on its own. Read at trace time.
+FUSED_QKV = False
+
 # "auto" attention keeps XLA's for key sequences shorter than this (the temporal attention
 # attends over T = 14-25 frames; cuDNN's flash kernels tile keys by 64-128). 0: cuDNN for all.
 CUDNN_MIN_KV_LEN = 0
@@ -567,9 +574,15 @@ class Attention(nn.Module):
             feats, use_bias=bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
         ctx = x if context is None else context.astype(self.dtype)
         lead, Sq, C = x.shape[:-2], x.shape[-2], x.shape[-1]
-        q = dense(inner, "to_q")(x)
-        k = dense(inner, "to_k")(ctx)
-        v = dense(inner, "to_v")(ctx)
+        if context is None and FUSED_QKV:
+            kernels = [_Kernel(inner, self.param_dtype, name=n)(C) for n in ("to_q", "to_k", "to_v")]
+            qkv = jax.lax.dot_general(x.astype(self.dtype), jnp.concatenate(kernels, 1).astype(self.dtype),
+                                      (((x.ndim - 1,), (0,)), ((), ())))
+            q, k, v = jnp.split(qkv, 3, axis=-1)
+        else:
+            q = dense(inner, "to_q")(x)
+            k = dense(inner, "to_k")(ctx)
+            v = dense(inner, "to_v")(ctx)
         Sk = k.shape[-2]
         if Sk == 1:
             # softmax over a single key is exactly 1: the output is that key's value.
@@ -591,6 +604,18 @@ class Attention(nn.Module):
                 o = jax.nn.dot_product_attention(q4, k4, v4, implementation="xla")
             o = o.reshape(lead + (Sq, inner))
         return dense(C, "to_out_0", bias=True)(o)
+
+
+class _Kernel(nn.Module):
+    """The ``kernel`` of a bias-free ``nn.Dense`` (same path, shape and initialiser), returned
+    rather than applied: lets :class:`Attention` concatenate ``to_q`` / ``to_k`` / ``to_v``."""
+
+    features: int
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, fan_in: int):
+        return self.param("kernel", nn.initializers.lecun_normal(), (fan_in, self.features), self.param_dtype)
 
 
 class GEGLU(nn.Module):

@@ -24,6 +24,8 @@ for stage in ${STAGES:-track sim train unet}; do
     unetd) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours (default, both variants) vs diffusers eager
     unetv) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants conv3d erfc_gelu+conv3d fast_norm fast_norm+xla_short_attn --profile $OUT/unet_prof --profile-top 40 --hlo-out $OUT/unet_hlo.txt.gz --out $OUT/unet_step.jsonl";;
     precision) cmd="python3 experiments/matmul_precision.py --n 4096 --out $OUT/matmul_precision.json";;  # IK under TF32 vs full f32
+    # the full comparison (diffusers eager and torch.compile) with the untimed variants
+    unetn) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --variants fused_qkv fast_norm+fused_qkv --out $OUT/unet_step.jsonl";;
     unetflags) cmd="bash experiments/gpu/unet_flags.sh";;  # ours under XLA flag sets (Triton GEMM fusion, cuBLASLt)
     *) echo "unknown stage $stage"; continue;;
   esac

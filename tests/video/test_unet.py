@@ -186,6 +186,35 @@ def test_fast_norm_and_temporal_conv_variants_parity(ref, temporal_conv):
     assert _rel(got, want) <= 1e-4, _rel(got, want)
 
 
+@pytest.mark.parity
+def test_fused_qkv_switch_parity(ref, monkeypatch):
+    """unet.FUSED_QKV (a benchmark switch: self-attention's q, k, v as one matmul of the three
+    kernels side by side) keeps the param tree, takes two matmuls out of every self-attention
+    and still matches diffusers."""
+    from dreamitate_jax.video import unet as unet_mod
+
+    model, d, cfg, params = ref
+    x, ts, ctx, ids = _inputs(np.random.default_rng(5), B=1, T=3, H=8, W=8, L=3, D=32, per_frame=False)
+    want = _torch_ref(model, x, ts, ctx, ids)
+    xin = jnp.asarray(x.transpose(0, 1, 3, 4, 2))
+    m = SpatioTemporalUNet(cfg)
+
+    def n_dots():
+        jaxpr = jax.make_jaxpr(lambda p: m.apply({"params": p}, xin, ts, ctx, ids))(params)
+        return str(jaxpr).count("dot_general[")
+
+    plain = n_dots()
+    monkeypatch.setattr(unet_mod, "FUSED_QKV", True)
+    fused = n_dots()
+    got = np.asarray(jax.jit(lambda p: m.apply({"params": p}, xin, ts, ctx, ids))(params))
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+    shapes = jax.eval_shape(lambda: m.init(jax.random.PRNGKey(0), xin, ts, ctx, ids))["params"]
+    assert jax.tree_util.tree_structure(shapes) == jax.tree_util.tree_structure(params)
+    n_self = sum(1 for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]
+                 if "attn1" in jax.tree_util.keystr(path) and "to_k" in jax.tree_util.keystr(path))
+    assert n_self > 0 and plain - fused == 2 * n_self, (plain, fused, n_self)
+
+
 def test_gelu_exact_matches_torch_and_erfc_form():
     """The GEGLU's GELU (erf form, fp32) is torch's exact GELU and flax's erfc form to float
     rounding, over the range where GELU is neither 0 nor x."""
