@@ -360,9 +360,9 @@ def _upsample_nearest(x, size: tuple[int, int]):
 
 # Experimental, for benchmarks/unet_step.py (variant "fused_qkv"), not measured on a GPU yet:
 # self-attention's q, k and v as one matmul against the three kernels side by side. The params
-# stay ``to_q`` / ``to_k`` / ``to_v``. XLA's GPU dot merger leaves operands over 32 MB apart, so
-# at SVD's top level (134,400 tokens x 320 channels, 86 MB in bf16) each projection reads the
-# activations on its own. Read at trace time.
+# stay ``to_q`` / ``to_k`` / ``to_v``. XLA's GPU dot merger merges only small dots (16-32 MB,
+# by version), so at SVD's top level (134,400 tokens x 320 channels, 86 MB in bf16) each
+# projection reads the activations on its own. Read at trace time.
 FUSED_QKV = False
 
 # "auto" attention keeps XLA's for key sequences shorter than this (the temporal attention
