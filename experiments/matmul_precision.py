@@ -50,20 +50,25 @@ def _targets(name: str, n: int, seed: int = 0):
     return np.random.default_rng(seed).uniform(lo, hi, (n, len(lo)))
 
 
-def _check_c(name: str, q, T_target):
-    """Float64 residuals (mm, deg) of joint angles ``q (n, N)`` against ``T_target (n, 4, 4)``."""
+def _fk_c(name: str, qs) -> np.ndarray:
+    """World flange poses ``(n, 4, 4)`` of joint angles ``qs (n, N)`` by MuJoCo C, in float64."""
     m = mujoco.MjModel.from_xml_string(arms.arm_xml(name))
     d = mujoco.MjData(m)
     Tb = _base_pose()
-    pe, re = [], []
-    for qi, t in zip(np.asarray(q, np.float64), np.asarray(T_target, np.float64)):
-        d.qpos[:] = qi
+    T = np.tile(np.eye(4), (len(qs), 1, 1))
+    for i, q in enumerate(np.asarray(qs, np.float64)):
+        d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
-        p = Tb[:3, :3] @ d.site_xpos[0] + Tb[:3, 3]
-        R = Tb[:3, :3] @ d.site_xmat[0].reshape(3, 3)
-        pe.append(1000.0 * np.linalg.norm(p - t[:3, 3]))
-        re.append(np.degrees(Rotation.from_matrix(R.T @ t[:3, :3]).magnitude()))
-    return np.asarray(pe), np.asarray(re)
+        T[i, :3, :3] = Tb[:3, :3] @ d.site_xmat[0].reshape(3, 3)
+        T[i, :3, 3] = Tb[:3, :3] @ d.site_xpos[0] + Tb[:3, 3]
+    return T
+
+
+def _residuals(T, T_target):
+    """Position (mm) and rotation (deg) residuals of poses ``T`` against ``T_target``."""
+    pe = 1000.0 * np.linalg.norm(T[:, :3, 3] - T_target[:, :3, 3], axis=-1)
+    rel = np.einsum("nji,njk->nik", T[:, :3, :3], T_target[:, :3, :3])  # R^T R_target
+    return pe, np.degrees(Rotation.from_matrix(rel).magnitude())
 
 
 def _stats(x):
@@ -72,17 +77,8 @@ def _stats(x):
 
 def run_arm(name: str, n: int, cfg: ik.IKConfig) -> dict:
     kin = ik.make_arm_kinematics(name, _base_pose())
-    qs = _targets(name, n)
     # the targets in float64 from MuJoCo C, so that neither precision setting shapes them
-    m = mujoco.MjModel.from_xml_string(arms.arm_xml(name))
-    d = mujoco.MjData(m)
-    Tb = _base_pose()
-    T = np.tile(np.eye(4), (n, 1, 1))
-    for i, q in enumerate(qs):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        T[i, :3, :3] = Tb[:3, :3] @ d.site_xmat[0].reshape(3, 3)
-        T[i, :3, 3] = Tb[:3, :3] @ d.site_xpos[0] + Tb[:3, 3]
+    T = _fk_c(name, _targets(name, n))
     Tj = jnp.asarray(T, jnp.float32)
     out = {}
     for prec in ("default", "highest"):
@@ -96,7 +92,7 @@ def run_arm(name: str, n: int, cfg: ik.IKConfig) -> dict:
             r = f(Tj)
             jax.block_until_ready(r.q)
             wall = time.perf_counter() - t0
-        pe, re = _check_c(name, r.q, T)
+        pe, re = _residuals(_fk_c(name, r.q), T)
         ok64 = (pe < POS_TOL_MM) & (re < ROT_TOL_DEG)
         claimed = np.asarray(r.reachable)
         out[prec] = {"pos_mm": _stats(pe), "rot_deg": _stats(re), "within_tol": float(ok64.mean()),

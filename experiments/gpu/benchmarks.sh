@@ -12,9 +12,9 @@ for stage in ${STAGES:-track sim train unet}; do
     # the shipped push-shape options beside the earlier 20 line-search iterations, same machine
     simls) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape --batch 4096 --steps 200 --c-steps 500 --opt ls_iterations=20";;
     simall) cmd="python3 benchmarks/sim_throughput.py --tasks rotation scooping sweeping --batch 4096 --steps 200";;
-    # every task scene at the three sizes (scooping, the slowest, last: lines stream)
     # scooping alone (its contact cap, scooping.MAX_CONTACTS), shorter rollouts: the slowest scene
     simscoop) cmd="python3 benchmarks/sim_throughput.py --tasks scooping --batch 1024 4096 16384 --steps 100 --reps 2";;
+    # every task scene at the three sizes (scooping, the slowest, last: lines stream)
     simsweep) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape sweeping rotation scooping --batch 1024 4096 16384 --steps 200";;
     ik) cmd="python3 benchmarks/ik_trajectory.py --batch 4096";;  # trajectory IK: compile, one, vmapped over trials
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
