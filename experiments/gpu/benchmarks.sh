@@ -30,6 +30,6 @@ for stage in ${STAGES:-track sim train unet}; do
     *) echo "unknown stage $stage"; continue;;
   esac
   echo "== $stage at $(elapsed) s: $cmd" | tee -a "$OUT/bench.log"
-  tmo_var="TMO_$stage"; timeout -s INT ${!tmo_var:-${TMO:-240}} $cmd 2>&1 | tee -a "$OUT/bench.log" | grep --line-buffered -E '^\{|rror|Traceback|ms|steps/s|slow|compiled|lowered|took' | tail -30
+  tmo_var="TMO_$stage"; timeout -k 30 -s INT ${!tmo_var:-${TMO:-240}} $cmd 2>&1 | tee -a "$OUT/bench.log" | grep --line-buffered -E '^\{|rror|Traceback|ms|steps/s|slow|compiled|lowered|took' | tail -30
 done
 echo "total $(elapsed) s"

@@ -6,7 +6,7 @@
 # 64 MiB carry beside the wheels.) A second call with the same RUN resumes from its checkpoint.
 cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 RUN=${RUN:-runs/dp_push}
-timeout -s INT ${TRAIN_TIMEOUT:-300} python3 -m dreamitate_jax.cli train-policy --data "${DATA:-data/push_ov_192}" \
+timeout -k 30 -s INT ${TRAIN_TIMEOUT:-300} python3 -m dreamitate_jax.cli train-policy --data "${DATA:-data/push_ov_192}" \
   --out "$RUN" --config "${CONFIG:-small}" --epochs "${EPOCHS:-200}" --batch "${BATCH:-64}" --every "${EVERY:-500}" \
   --no-progress 2>&1 | tee "$OUT/train_dp.log" | grep -E "step [0-9]*0{2}:|wrote|resumed|clips|rror" | tail -30
 echo "train rc=$? at $(elapsed) s"
@@ -14,7 +14,7 @@ echo "train rc=$? at $(elapsed) s"
 tar czf "$OUT/dp_run.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")"
 [ -d "$RUN/policy" ] || exit 0
 [ "${EVAL:-1}" = 0 ] && exit 0
-timeout -s INT ${EVAL_TIMEOUT:-240} python3 -m dreamitate_jax.cli evaluate --task push_shape --policy diffusion_policy \
+timeout -k 30 -s INT ${EVAL_TIMEOUT:-240} python3 -m dreamitate_jax.cli evaluate --task push_shape --policy diffusion_policy \
   --split test --trials 32 --samples 4 --checkpoint "$RUN/policy" --out "$OUT/eval_dp" --backend c --no-progress 2>&1 \
   | tee "$OUT/eval_dp.log" | tail -20
 echo "eval rc=$? at $(elapsed) s"

@@ -14,7 +14,7 @@ cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 if [ -n "$LC_BENCH" ]; then
   # first the latent cache's gain on this GPU (benchmarks/latent_cache.py, <= 110 s), then the
   # training in what is left of TOTAL
-  timeout -s INT 110 python3 benchmarks/latent_cache.py --json "$OUT/latent_cache.jsonl" 2>&1 | tee "$OUT/latent_cache.log" | tail -4
+  timeout -k 30 -s INT 110 python3 benchmarks/latent_cache.py --json "$OUT/latent_cache.jsonl" 2>&1 | tee "$OUT/latent_cache.log" | tail -4
   TOTAL=$(( ${TOTAL:-530} - $(elapsed) )); T0=$(date +%s)
 fi
 DATA=${DATA:-data/push_ov}
@@ -25,13 +25,13 @@ COMMON="$COMMON ${VAE_INIT:+--vae-init $VAE_INIT}"
 if [ -n "$VAE_FIRST" ]; then
   # continue the VAE checkpoint carried in RUN/vae_ckpt for VAE_S seconds (rewrites RUN/vae), then
   # train the UNet on it with what is left of TOTAL
-  timeout -s INT $(( ${VAE_S:-110} + 60 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
+  timeout -k 30 -s INT $(( ${VAE_S:-110} + 60 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
     --stage vae --vae-seconds "${VAE_S:-110}" --vae-steps 100000 --no-progress --log-every 200 --workers 12 $COMMON \
     2>&1 | tee "$OUT/train_vae.log" | tail -8
   echo "vae rc=$? after $(elapsed) s"
   TOTAL=$(( ${TOTAL:-530} - $(elapsed) )); EXTRA="--stage unet $EXTRA"
 fi
-timeout -s INT $(( ${TOTAL:-530} + 35 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
+timeout -k 30 -s INT $(( ${TOTAL:-530} + 35 )) python3 experiments/train_small_push.py --data "$DATA" --out "$RUN" \
   --total-seconds "${TOTAL:-530}" --export-margin 40 --vae-seconds "${VAE_S:-110}" --export "$RUN/pack" \
   --no-progress --log-every 200 --workers 12 $COMMON $EXTRA 2>&1 | tee "$OUT/train.log" | grep --line-buffered -vE "^step [0-9]*[1-9]00 "
 echo "train rc=$? after $(elapsed) s"

@@ -1,0 +1,35 @@
+#!/bin/bash
+# The small push-shape model from scratch on the shipped frozen VAE, then its P5 generations, the
+# full-config train-step benchmark and the P7 evaluation, as one job of JOB_SECONDS (default 1600)
+# that outlives one device call:
+#   bash experiments/gpu/detach.sh start small bash experiments/gpu/small_job.sh
+#   bash experiments/gpu/detach.sh wait small 570 'pack.tar.*'      (each later call)
+# Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test, .whl (diffusers for the
+# train-step benchmark, MJX for P7) and .gl.
+# TRAIN_S: the training's own budget (start-up, compile and export included; default 850).
+cd "$(dirname "$0")/../.." || exit 1
+T_JOB=$(date +%s)
+DEADLINE=$(( T_JOB + ${JOB_SECONDS:-1600} ))
+export WHL=${WHL:-.whl}
+RUN=${RUN:-runs/small_job}
+RUN=$RUN DATA=${DATA:-data/push_ov_192} TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
+  EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
+  bash experiments/gpu/train_small.sh
+[ -f "$RUN/pack/pipeline.json" ] || { echo "no pack exported"; exit 1; }
+left=$(( DEADLINE - $(date +%s) ))
+echo "training done; $left s of the job left"
+# P5 first (the model's own figure), then the full-config train-step benchmark (P5's other
+# must-show; TRAIN_STEP_S=0 skips it), then P7 in what is left
+CK=$RUN/pack P7=0 GEN_TIMEOUT=${GEN_TIMEOUT:-240} bash experiments/gpu/evaluate_small.sh
+if [ "${TRAIN_STEP_S:-420}" -gt 0 ]; then
+  STAGES=train TMO_train=${TRAIN_STEP_S:-420} bash experiments/gpu/benchmarks.sh
+fi
+left=$(( DEADLINE - $(date +%s) - 15 ))
+if [ "$left" -gt "${P7_MIN_S:-240}" ]; then
+  # evaluate_small.sh runs P5 again unless told otherwise: call the P7 half directly
+  CK=$RUN/pack EVAL_TIMEOUT=$left P5=0 bash experiments/gpu/evaluate_small.sh
+else
+  echo "P7 not run: $left s left"
+fi
+tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log *.txt *.jsonl 2>/dev/null)
+echo "job done after $(( $(date +%s) - T_JOB )) s"
