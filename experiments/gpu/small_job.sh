@@ -10,7 +10,11 @@
 cd "$(dirname "$0")/../.." || exit 1
 T_JOB=$(date +%s)
 DEADLINE=$(( T_JOB + ${JOB_SECONDS:-1600} ))
+# the wheels, EGL and XLA flags once, exported to every step: on 2026-12-22 the P5 and P7 steps,
+# each setting itself up again, ran without trimesh on the path (the training step had it)
 export WHL=${WHL:-.whl}
+source experiments/gpu/common.sh
+python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
 RUN=${RUN:-runs/small_job}
 RUN=$RUN DATA=${DATA:-data/push_ov_192} TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
