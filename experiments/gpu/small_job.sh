@@ -1,17 +1,18 @@
 #!/bin/bash
-# The small push-shape model from scratch on the shipped frozen VAE, then its P5 generations, the
-# full-config train-step benchmark and the P7 evaluation, as one job of JOB_SECONDS (default 1600)
-# that outlives one device call:
+# The small push-shape model from scratch on the shipped frozen VAE, then its P5 generations and
+# the P7 evaluation, as one job of JOB_SECONDS (default 1600) that outlives one device call:
 #   bash experiments/gpu/detach.sh start small bash experiments/gpu/small_job.sh
 #   bash experiments/gpu/detach.sh wait small 570 'pack.tar.*'      (each later call)
-# Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test, .whl (diffusers for the
-# train-step benchmark, MJX for P7) and .gl.
+# Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test, .whl (MJX for P7) and .gl.
+# (The full-config train-step benchmark is stage `train` of benchmarks.sh, a call of its own: on
+# 2026-12-22 its first of four measurements did not finish in 240 s.)
 # TRAIN_S: the training's own budget (start-up, compile and export included; default 850).
 cd "$(dirname "$0")/../.." || exit 1
 T_JOB=$(date +%s)
 DEADLINE=$(( T_JOB + ${JOB_SECONDS:-1600} ))
 # the wheels, EGL and XLA flags once, exported to every step: on 2026-12-22 the P5 and P7 steps,
-# each setting itself up again, ran without trimesh on the path (the training step had it)
+# each setting itself up again, ran without trimesh on the path (the training step had it;
+# common.sh now also reuses an earlier install in /tmp/site)
 export WHL=${WHL:-.whl}
 source experiments/gpu/common.sh
 python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
@@ -22,12 +23,8 @@ RUN=$RUN DATA=${DATA:-data/push_ov_192} TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
 [ -f "$RUN/pack/pipeline.json" ] || { echo "no pack exported"; exit 1; }
 left=$(( DEADLINE - $(date +%s) ))
 echo "training done; $left s of the job left"
-# P5 first (the model's own figure), then the full-config train-step benchmark (P5's other
-# must-show; TRAIN_STEP_S=0 skips it), then P7 in what is left
+# P5 first (the model's own figure), then P7 in what is left
 CK=$RUN/pack P7=0 GEN_TIMEOUT=${GEN_TIMEOUT:-240} bash experiments/gpu/evaluate_small.sh
-if [ "${TRAIN_STEP_S:-420}" -gt 0 ]; then
-  STAGES=train TMO_train=${TRAIN_STEP_S:-420} bash experiments/gpu/benchmarks.sh
-fi
 left=$(( DEADLINE - $(date +%s) - 15 ))
 if [ "$left" -gt "${P7_MIN_S:-240}" ]; then
   # evaluate_small.sh runs P5 again unless told otherwise: call the P7 half directly
