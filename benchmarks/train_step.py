@@ -17,7 +17,11 @@ after ``--warmup``) and peak device memory, and for JAX also the compiled progra
 temp memory, beside the same numbers for a *naive* masked step (gradients of the whole UNet,
 then ``optax.multi_transform`` zeroing the frozen part) -- the split-tree step computes
 weight gradients only for trainable leaves, so its FLOPs / temp memory must be lower.
-Prints one JSON line per measurement (``--json FILE`` collects them).
+Prints one JSON line per measurement (``--json FILE`` appends each as soon as it exists), with
+the worker's set-up times (``init_s``; JAX also ``lower_s``, ``compile_s``) and ``worker_s``.
+Each measurement runs in its own process whose progress (set-up phases, every step's time) is
+streamed to stderr; ``--worker-timeout S`` bounds one measurement and ``--frameworks`` picks
+and orders them, so a run under a time limit still says where each measurement got to.
 """
 
 from __future__ import annotations
@@ -82,13 +86,22 @@ def _naive_step(pcfg, tcfg):
     return step
 
 
+def _log(msg: str) -> None:
+    """Progress on stderr: the parent streams it live, so a run cut short still shows where it was."""
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
 def bench_jax(pcfg, tcfg, batch, steps, warmup, naive=True):
     import jax
 
     from dreamitate_jax.video import pipeline as P, train as T
 
-    params = P.init_pipeline_params(pcfg, jax.random.PRNGKey(0))
-    res = {}
+    t0 = time.perf_counter()
+    # random values of the right shapes in one program per network (the modules' own init
+    # compiles for minutes at full size; a step's time does not depend on the values)
+    params = jax.block_until_ready(P.random_pipeline_params(pcfg, jax.random.PRNGKey(0)))
+    res = {"init_s": round(time.perf_counter() - t0, 1)}
+    _log(f"jax: random params in {res['init_s']} s")
     if naive:
         mask = T.trainable_mask(params["unet"], tcfg.trainable)
         tx = T.make_optimizer(tcfg, mask)
@@ -106,7 +119,15 @@ def bench_jax(pcfg, tcfg, batch, steps, warmup, naive=True):
     del params
     step = T.make_train_step(pcfg, tcfg)
     key = T.step_key(state)
-    compiled = step.lower(state, batch, key).compile()
+    t0 = time.perf_counter()
+    lowered = step.lower(state, batch, key)
+    res["lower_s"] = round(time.perf_counter() - t0, 1)
+    _log(f"jax: step traced and lowered in {res['lower_s']} s; compiling")
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
+    res["compile_s"] = round(time.perf_counter() - t0, 1)
+    _log(f"jax: step compiled in {res['compile_s']} s")
+    del lowered
     ma = compiled.memory_analysis()
     res["flops"] = _flops(compiled)
     res["temp_bytes"] = int(getattr(ma, "temp_size_in_bytes", -1)) if ma is not None else -1
@@ -116,8 +137,10 @@ def bench_jax(pcfg, tcfg, batch, steps, warmup, naive=True):
         t0 = time.perf_counter()
         state, m = compiled(state, batch, T.step_key(state))
         jax.block_until_ready(m["loss"])
+        dt = time.perf_counter() - t0
+        _log(f"jax: step {i + 1} of {warmup + steps}: {dt * 1e3:.1f} ms{' (warm-up)' if i < warmup else ''}")
         if i >= warmup:
-            times.append(time.perf_counter() - t0)
+            times.append(dt)
     res["step_s"] = statistics.median(times)
     res["loss"] = float(m["loss"])
     dev = jax.devices()[0]
@@ -136,8 +159,11 @@ def bench_torch(pcfg, tcfg, batch, steps, warmup, small):
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(0)
+    t_init = time.perf_counter()
     unet, vae, clip = diffusers_modules(pcfg.unet, pcfg.vae, pcfg.embedder)
     unet, vae, clip = unet.to(dev), vae.to(dev).eval(), clip.to(dev).eval()
+    init_s = round(time.perf_counter() - t_init, 1)
+    _log(f"torch: random modules on {dev} in {init_s} s")
     e = pcfg.embedder
     for m in (vae, clip):
         m.requires_grad_(False)
@@ -195,9 +221,11 @@ def bench_torch(pcfg, tcfg, batch, steps, warmup, small):
         loss = one()
         if dev == "cuda":
             torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+        _log(f"torch: step {i + 1} of {warmup + steps}: {dt * 1e3:.1f} ms{' (warm-up)' if i < warmup else ''}")
         if i >= warmup:
-            times.append(time.perf_counter() - t0)
-    res = {"step_s": statistics.median(times), "loss": float(loss.detach()),
+            times.append(dt)
+    res = {"step_s": statistics.median(times), "loss": float(loss.detach()), "init_s": init_s,
            "trainable_params": sum(p.numel() for p in train)}
     res["peak_bytes"] = int(torch.cuda.max_memory_allocated()) if dev == "cuda" else -1
     res["device"] = torch.cuda.get_device_name() if dev == "cuda" else "cpu"
@@ -240,6 +268,9 @@ def main(argv=None) -> int:
     p.add_argument("--naive", choices=("auto", "yes", "no"), default="auto",
                    help="also compile the naive full-gradient masked step (auto: only with --small)")
     p.add_argument("--json", default=None, help="append the JSON lines to this file")
+    p.add_argument("--frameworks", nargs="+", choices=("jax", "torch+diffusers"), default=["jax", "torch+diffusers"],
+                   help="which measurements, in this order, per trainable subset")
+    p.add_argument("--worker-timeout", type=float, default=None, help="seconds one measurement may take")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # "framework:trainable", one measurement
     args = p.parse_args(argv)
 
@@ -248,29 +279,65 @@ def main(argv=None) -> int:
         print("RESULT " + json.dumps(_measure(args, framework, which)), flush=True)
         return 0
     # every measurement in its own process: clean peak-memory counters, and JAX and torch never
-    # share the GPU (JAX would preallocate it)
+    # share the GPU (JAX would preallocate it). Each worker's stderr (its progress) is streamed
+    # live and each row is appended to --json as soon as it exists, so a run stopped by a time
+    # limit keeps what it measured.
+    import collections
     import os
     import subprocess
+    import threading
 
     passthrough = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--json")]
     if args.json:
         passthrough = [a for a in passthrough if a != args.json]
+    frameworks = [f for f in args.frameworks if not (args.skip_torch and f != "jax")]
     rows = []
     for which in args.trainable:
-        for framework in ("jax",) + (() if args.skip_torch else ("torch+diffusers",)):
+        for framework in frameworks:
             cmd = [sys.executable, os.path.abspath(__file__), *passthrough, "--worker", f"{framework}:{which}"]
-            r = subprocess.run(cmd, capture_output=True, text=True)
-            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-            if r.returncode != 0 or not lines:
-                row = {"framework": framework, "trainable": which, "error": (r.stderr or r.stdout)[-2000:]}
-            else:
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            tail, out_lines = collections.deque(maxlen=40), []
+
+            def _forward(stream=proc.stderr, tail=tail):
+                for line in stream:
+                    tail.append(line)
+                    sys.stderr.write(line)
+                    sys.stderr.flush()
+
+            # both pipes drained by threads (communicate() would race the forwarder for stderr)
+            readers = [threading.Thread(target=_forward, daemon=True),
+                       threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)]
+            for t in readers:
+                t.start()
+            try:
+                proc.wait(timeout=args.worker_timeout)
+                err = None if proc.returncode == 0 else f"worker exited with {proc.returncode}"
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                err = f"timed out after {args.worker_timeout:.0f} s"
+            except KeyboardInterrupt:
+                proc.kill()
+                proc.wait()
+                print(json.dumps({"framework": framework, "trainable": which, "error": "interrupted",
+                                  "after_s": round(time.perf_counter() - t0, 1)}), flush=True)
+                return 130
+            for t in readers:
+                t.join(timeout=5)
+            out = "".join(out_lines)
+            lines = [ln for ln in (out or "").splitlines() if ln.startswith("RESULT ")]
+            if err is None and lines:
                 row = json.loads(lines[-1][len("RESULT "):])
+            else:
+                row = {"framework": framework, "trainable": which, "error": err or "no RESULT line",
+                       "stderr_tail": "".join(tail)[-2000:]}
+            row["worker_s"] = round(time.perf_counter() - t0, 1)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    if args.json:
-        with open(args.json, "a") as f:
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
+            if args.json:
+                with open(args.json, "a") as f:
+                    f.write(json.dumps(row) + "\n")
     return 0 if all("error" not in r for r in rows) else 1
 
 

@@ -106,6 +106,10 @@ def main(argv=None) -> int:
     loader = ClipLoader(paths, width=w, height=h, batch_size=len(paths), seed=0, spec=task_spec("push_shape"),
                         shuffle=False, workers=4, success_only=False)
     arr = loader.make_batch(0).arrays
+    # a multi-step episode (collect --steps K) holds one clip per recorded step: clip i of the
+    # batch comes from episode episode_index[i], starting at clip_starts[clip_index[i]]
+    clip_eps = [Path(loader.infos[int(k)].path) for k in arr["episode_index"]]
+    clip_start_s = [float(loader.clips[int(c)][1]) for c in arr["clip_index"]]
     loader.close()
     cond = arr["cond_images"]  # (N, 2, h, w, 3)
     t0 = time.time()
@@ -127,7 +131,7 @@ def main(argv=None) -> int:
     # the policy's tracker (settings for frames of this size)
     track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"), size=(w, h), tool="pusher")
     rows, t1 = [], time.time()
-    for i, path in enumerate(paths):
+    for i, path in enumerate(clip_eps):
         e = ep.read_episode(path)
         rig = e.rig.crop_resize(w, h)
         vid = vids[i]
@@ -137,7 +141,7 @@ def main(argv=None) -> int:
         valid = np.asarray(tr.valid)[1:]
         idx = arr["source_index"][i, 1:s]  # source frame of each tracked step
         T_w_c1 = np.asarray(rig.T_world_cam1)
-        row = dict(episode=str(path.name if hasattr(path, "name") else path), valid_frames=int(valid.sum()))
+        row = dict(episode=path.name, clip_start_s=clip_start_s[i], valid_frames=int(valid.sum()))
         if valid.any():
             k = int(np.nonzero(valid)[0][-1])
             T_dream = T_w_c1 @ np.asarray(tr.T_cam1_tool)[1 + k]

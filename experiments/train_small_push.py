@@ -76,6 +76,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--ema-decay", type=float, default=0.999)
+    p.add_argument("--schedule", choices=("constant", "cosine"), default="constant",
+                   help="UNet learning rate after the warm-up: constant, or cosine to 0 at --steps (set --steps to the steps the budget allows)")
+    p.add_argument("--warmup-steps", type=int, default=200, help="UNet learning-rate warm-up steps")
     p.add_argument("--compute-dtype", default=None,
                    help="UNet compute dtype of the UNet stage, e.g. bfloat16 (params and Adam stay fp32; default fp32)")
     p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
@@ -202,7 +205,7 @@ def main(argv=None) -> int:
     export = a.export or str(out / "pack")
     argv_t = ["--task", "push_shape", "--config", a.config, "--data", a.data, "--out", str(out / "unet"),
               "--vae", str(vae_dir), "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),
-              "--warmup-steps", "200", "--ema-decay", str(a.ema_decay), "--width", str(a.width),
+              "--warmup-steps", str(a.warmup_steps), "--schedule", a.schedule, "--ema-decay", str(a.ema_decay), "--width", str(a.width),
               "--height", str(a.height), "--seed", str(a.seed), "--workers", str(a.workers), "--prefetch", "6",
               "--cache-dir", cache, "--log-every", str(a.log_every), "--checkpoint-every", "1000", "--keep", "1",
               "--sample-every", "0", "--export", export, "--sync-checkpoints"]

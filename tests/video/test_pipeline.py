@@ -147,3 +147,35 @@ def test_cli_generate_real_rig(ref_pipe, tmp_path):
     cv2.imwrite(str(tmp_path / "c.png"), rng.integers(0, 256, (40, 80, 3), dtype=np.uint8))
     argv[2] = str(tmp_path / "c.png")
     assert main(argv) == 2
+
+
+def test_random_pipeline_params_match_init_shapes():
+    """The benchmarks' cheap params have init_pipeline_params' exact tree, shapes and dtypes."""
+    from dreamitate_jax.video import embedder as E, vae as V
+    from dreamitate_jax.video.unet import UNetConfig
+
+    pcfg = P.PipelineConfig(UNetConfig.tiny(num_frames=T, cross_attention_dim=16), V.VAEConfig.tiny(), E.CLIPVisionConfig.tiny())
+    want = jax.eval_shape(lambda k: P.init_pipeline_params(pcfg, k), jax.random.PRNGKey(0))
+    got = P.pipeline_param_shapes(pcfg)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), got, want)))
+
+
+def test_fill_random_follows_the_leaf_names():
+    shapes = {"conv": {"kernel": jax.ShapeDtypeStruct((3, 3, 64, 32), jnp.float32),
+                       "bias": jax.ShapeDtypeStruct((32,), jnp.float32)},
+              "norm": {"scale": jax.ShapeDtypeStruct((32,), jnp.bfloat16)},
+              "mix_factor": jax.ShapeDtypeStruct((1,), jnp.float32),
+              "pos": {"embedding": jax.ShapeDtypeStruct((50, 64), jnp.float32)},
+              "steps": jax.ShapeDtypeStruct((2,), jnp.int32)}
+    p = P._fill_random(shapes, jax.random.PRNGKey(3))
+    k = np.asarray(p["conv"]["kernel"])
+    assert k.shape == (3, 3, 64, 32) and abs(k.std() * np.sqrt(3 * 3 * 64) - 1) < 0.05 and abs(k.mean()) < 0.01
+    np.testing.assert_array_equal(np.asarray(p["conv"]["bias"]), 0)
+    assert p["norm"]["scale"].dtype == jnp.bfloat16 and np.all(np.asarray(p["norm"]["scale"], np.float32) == 1)
+    np.testing.assert_array_equal(np.asarray(p["mix_factor"]), 0.5)
+    e = np.asarray(p["pos"]["embedding"])
+    assert abs(e.std() - 0.02) < 0.003
+    # the kernel and the embedding come from disjoint slices of the draw
+    assert abs(np.corrcoef(k.ravel()[:3200], e.ravel())[0, 1]) < 0.1
+    assert p["steps"].dtype == jnp.int32 and np.all(np.asarray(p["steps"]) == 0)
