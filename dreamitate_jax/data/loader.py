@@ -45,7 +45,8 @@ __all__ = ["Batch", "ClipLoader", "batch_positions", "shard_batch", "collate"]
 class Batch(NamedTuple):
     """One (process-local) batch. ``arrays`` holds numpy arrays with leading dim ``B_local``:
 
-    frames (B, 25, H, W, 3) uint8, cond_images (B, 2, H, W, 3) uint8, view (B, 25) int32,
+    frames (B, 25, H, W, 3) uint8 (absent with ``ClipLoader(frames=False)``),
+    cond_images (B, 2, H, W, 3) uint8, view (B, 25) int32,
     source_index (B, 25) int32, time_s (B, 25) float32, valid (B, 25) bool, fps_id (B,) int32,
     motion_bucket_id (B,) int32, K (B, 2, 3, 3) float32, T_world_cam (B, 2, 4, 4) float32,
     clip_index (B,) int32 (the clip's number in ``ClipLoader.clips``), episode_index (B,) int32,
@@ -84,9 +85,13 @@ def batch_positions(
 
 
 def collate(clip_list: Sequence[clips_mod.Clip], with_poses: bool = False) -> dict:
-    """Stack clips into the batch arrays of :class:`Batch` (without episode_index/epoch)."""
-    out = {
-        "frames": np.stack([c.frames for c in clip_list]),
+    """Stack clips into the batch arrays of :class:`Batch` (without episode_index/epoch).
+    Clips without frames (``frames`` None, all of them) give a batch without ``frames``."""
+    has = [c.frames is not None for c in clip_list]
+    if any(has) and not all(has):
+        raise ValueError("collate: some clips have frames and some do not")
+    out = {"frames": np.stack([c.frames for c in clip_list])} if all(has) else {}
+    out.update({
         "cond_images": np.stack([c.cond_images for c in clip_list]),
         "view": np.stack([c.view for c in clip_list]).astype(np.int32),
         "source_index": np.stack([c.source_index for c in clip_list]).astype(np.int32),
@@ -96,7 +101,7 @@ def collate(clip_list: Sequence[clips_mod.Clip], with_poses: bool = False) -> di
         "motion_bucket_id": np.asarray([c.motion_bucket_id for c in clip_list], np.int32),
         "K": np.stack([c.K for c in clip_list]).astype(np.float32),
         "T_world_cam": np.stack([c.T_world_cam for c in clip_list]).astype(np.float32),
-    }
+    })
     if with_poses:
         out["tool_T_cam1"] = np.stack([c.tool_T_cam1 for c in clip_list]).astype(np.float32)
     return out
@@ -153,6 +158,10 @@ class ClipLoader:
         same number of tools.
       cache_dir: optional folder caching each packed clip as .npz (keyed by the episode's
         files, the spec and the resolution), so later epochs skip video decoding.
+      frames: False: batches carry no ``frames`` (a trainer whose latents are cached, see
+        ``video.train.LatentCache.fill``, needs only the conditioning images); each clip is
+        then packed once and kept in memory without its frames (cond_images and the small
+        arrays: 0.13 MB a clip at 192x112), so later epochs decode nothing.
       process_index, process_count: this process's slice of the global batch (defaults:
         ``jax.process_index()`` / ``jax.process_count()``).
     """
@@ -176,6 +185,7 @@ class ClipLoader:
         cache_dir: str | os.PathLike | None = None,
         process_index: int | None = None,
         process_count: int | None = None,
+        frames: bool = True,
     ):
         if batch_size <= 0:
             raise ValueError(f"batch_size: must be positive, got {batch_size}")
@@ -229,6 +239,8 @@ class ClipLoader:
         self.prefetch = int(prefetch)
         self.workers = int(workers)
         self.with_poses = with_poses
+        self.frames = bool(frames)
+        self._light: dict[int, clips_mod.Clip] = {}  # frames=False: packed clips without frames
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         if self.cache_dir is not None:
             self.cache_dir.mkdir(parents=True, exist_ok=True)
@@ -277,7 +289,17 @@ class ClipLoader:
         return self.cache_dir / f"{info.path.name}-{key}.npz"
 
     def load_clip(self, clip_index: int) -> clips_mod.Clip:
-        """Packed clip ``clip_index`` of ``self.clips`` (through the cache if enabled)."""
+        """Packed clip ``clip_index`` of ``self.clips`` (through the cache if enabled; with
+        ``frames=False`` without its frames, from memory after its first load)."""
+        if not self.frames:
+            clip = self._light.get(clip_index)
+            if clip is None:
+                clip = self._load_full(clip_index)._replace(frames=None)
+                self._light[clip_index] = clip  # a race only packs a clip twice
+            return clip
+        return self._load_full(clip_index)
+
+    def _load_full(self, clip_index: int) -> clips_mod.Clip:
         episode_index, start_s = self.clips[clip_index]
         info = self.infos[episode_index]
         spec = self.spec if self.spec is not None else clips_mod.task_spec(info.meta.task)

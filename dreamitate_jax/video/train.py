@@ -594,13 +594,24 @@ class LatentCache:
         return dict(clips=len(self._store), mbytes=self.nbytes / 1e6, hits=self.hits, misses=self.misses,
                     overflow=self.overflow)
 
+    def _put(self, c: int, m1: np.ndarray, lv1: np.ndarray) -> None:
+        size = m1.nbytes + lv1.nbytes
+        if self.nbytes + size <= self.max_bytes:
+            self._store[c] = (m1, lv1)
+            self.nbytes += size
+        else:
+            self.overflow += 1
+
     def latents(self, vae_params, arrays: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """``(mean, logvar)`` float32 ``(B, T, h, w, C)`` of the batch's clips."""
-        if "clip_index" not in arrays or "frames" not in arrays:
-            raise ValueError(f"LatentCache: the batch needs 'clip_index' and 'frames' (have {sorted(arrays)})")
+        if "clip_index" not in arrays:
+            raise ValueError(f"LatentCache: the batch needs 'clip_index' (have {sorted(arrays)})")
         ids = [int(i) for i in np.asarray(arrays["clip_index"]).reshape(-1)]
         todo = [j for j, c in enumerate(ids) if c not in self._store]
         fresh = {}
+        if todo and "frames" not in arrays:
+            raise ValueError(f"LatentCache: clips {[ids[j] for j in todo][:5]} are not cached and the batch has no "
+                             "'frames' to encode them from (fill() the cache first, or load frames)")
         if todo:
             # the missing clips, padded to the batch's size with its first (one program shape)
             pick = np.asarray(todo + [todo[0]] * (len(ids) - len(todo)))
@@ -610,14 +621,32 @@ class LatentCache:
         self.hits += len(ids) - len(todo)
         self.misses += len(todo)
         for c, (m1, lv1) in fresh.items():
-            size = m1.nbytes + lv1.nbytes
-            if self.nbytes + size <= self.max_bytes:
-                self._store[c] = (m1, lv1)
-                self.nbytes += size
-            else:
-                self.overflow += 1
+            self._put(c, m1, lv1)
         get = lambda c: self._store[c] if c in self._store else fresh[c]  # noqa: E731
         return (np.stack([get(c)[0] for c in ids]), np.stack([get(c)[1] for c in ids]))
+
+    def fill(self, vae_params, loader, workers: int | None = None) -> bool:
+        """Encode every clip of ``loader`` (a ``ClipLoader`` with frames) now, ``loader.batch_size``
+        at a time, with the clips packed on ``workers`` threads. True when all of them fit:
+        a loader made with ``frames=False`` over the same episodes then feeds the training,
+        and no step decodes a video again. Clips already cached are skipped."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        todo = [c for c in range(loader.n_clips) if c not in self._store]
+        bs = max(int(loader.batch_size), 1)
+        with ThreadPoolExecutor(max(int(workers or loader.workers), 1)) as pool:
+            for i in range(0, len(todo), bs):
+                ids = todo[i:i + bs]
+                frames = np.stack([c.frames for c in pool.map(loader.load_clip, ids)])
+                if len(ids) < bs:  # the encoder's one program shape: pad with the first clip
+                    frames = np.concatenate([frames, np.repeat(frames[:1], bs - len(ids), 0)])
+                m, lv = jax.device_get(self._encode(vae_params, frames))
+                self.misses += len(ids)
+                for n, c in enumerate(ids):
+                    self._put(c, np.asarray(m[n], np.float32), np.asarray(lv[n], np.float32))
+                if any(c not in self._store for c in ids):
+                    break  # full: the rest would be encoded for nothing
+        return all(c in self._store for c in range(loader.n_clips))
 
     def batch(self, vae_params, arrays: Mapping[str, Any]) -> dict:
         """The train step's batch: ``arrays``' model entries with the frames' cached latents."""

@@ -13,10 +13,11 @@ Appendix A per task (768x448, lr 1e-5, batch 4, 16384 / 17408 steps, fps 5-6, mo
 200) for ``--config svd``; ``small`` (192x112, trained from scratch with its small image
 encoder) and ``tiny`` (tests) configs share the code path.
 
-The frozen VAE encodes a clip's frames the first time the clip is drawn; its latents are then
-kept in host memory (``--latent-cache-gb``, :class:`..train.LatentCache`) and the later steps
-skip the encoder. This is exact: the clips are not augmented, and a resumed run encodes them
-again to the same values.
+The frozen VAE encodes every clip's frames once, before the first step; their latents are
+kept in host memory (``--latent-cache-gb``, :class:`..train.LatentCache`) and the steps skip
+the encoder. When they all fit, the batches carry no frames at all: the loader packs each clip
+once and keeps only its conditioning images, so no step decodes a video. This is exact: the
+clips are not augmented, and a resumed run encodes them again to the same values.
 
 Examples::
 
@@ -381,16 +382,28 @@ def main(argv=None) -> int:
         pcfg, tcfg, out_shardings=(S.tree_shardings(state, mesh), S.replicated(mesh)),
     )
     writer = T.EventWriter(out / "tb") if is_main else None
+    lcache, frames = None, True
+    if args.latent_cache_gb > 0 and jax.process_count() == 1:
+        # every clip's latents now, before the first step: when they all fit, the batches need
+        # no frames and no step decodes a video (the loader keeps the clips' small parts)
+        t_fill = time.time()
+        lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
+        fill_loader = ClipLoader(episodes, width=width, height=height, batch_size=tcfg.batch_size, seed=args.seed,
+                                 spec=spec, shuffle=False, workers=args.workers, cache_dir=args.cache_dir)
+        frames = not lcache.fill(state.frozen["vae"], fill_loader)
+        fill_loader.close()
+        if is_main:
+            st = lcache.stats()
+            print(f"latent cache: {st['clips']} of {fill_loader.n_clips} clips encoded in {time.time() - t_fill:.1f} s "
+                  f"({st['mbytes']:.0f} MB)" + ("; the rest are encoded when drawn" if frames else
+                                                "; batches carry no frames"), flush=True)
+    elif args.latent_cache_gb > 0 and is_main:
+        print("latent cache: off (several processes)", flush=True)
     loader = ClipLoader(
         episodes, width=width, height=height, batch_size=tcfg.batch_size, seed=args.seed, spec=spec,
         start_step=loader_step, max_steps=loader_step + (tcfg.steps - start), prefetch=args.prefetch,
-        workers=args.workers, cache_dir=args.cache_dir,
+        workers=args.workers, cache_dir=args.cache_dir, frames=frames,
     )
-    lcache = None
-    if args.latent_cache_gb > 0 and jax.process_count() == 1:
-        lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
-    elif args.latent_cache_gb > 0 and is_main:
-        print("latent cache: off (several processes)", flush=True)
     bar = None
     if is_main and not args.no_progress:
         from tqdm import tqdm

@@ -33,4 +33,11 @@ else
   echo "P7 not run: $left s left"
 fi
 tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log *.txt *.jsonl 2>/dev/null)
+# the persistent compilation cache (the train step took 146-202 s to compile on an H100): a next
+# session on the same card, JAX and code unpacks it into /tmp first (tar xzf jax_cache.tgz -C /tmp)
+if [ -d "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}" ]; then
+  tar czf "$OUT/jax_cache.tgz" -C "$(dirname "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}")" \
+    "$(basename "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}")"
+  echo "compilation cache: $(du -h "$OUT/jax_cache.tgz" | cut -f1)"
+fi
 echo "job done after $(( $(date +%s) - T_JOB )) s"

@@ -220,3 +220,23 @@ def test_batches_shard_over_a_data_mesh(episode_root):
                        text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "SHARDED-OK" in r.stdout
+
+
+def test_loader_without_frames_packs_each_clip_once(episode_root, monkeypatch):
+    """frames=False: the same batches minus 'frames', every clip packed once and then served
+    from memory (three epochs of 7 clips, 7 packs); collate refuses a mix."""
+    full = _take(_loader(episode_root), 7)
+    calls = []
+    real = ld.clips_mod.clip_from_episode
+    monkeypatch.setattr(ld.clips_mod, "clip_from_episode", lambda *a, **k: calls.append(1) or real(*a, **k))
+    light = _take(_loader(episode_root, frames=False), 7)
+    assert len(calls) == 7
+    for x, y in zip(full, light):
+        assert set(x.arrays) - set(y.arrays) == {"frames"}
+        for k, v in y.arrays.items():
+            np.testing.assert_array_equal(v, x.arrays[k])
+    clip = full[0].arrays
+    with_f = _loader(episode_root).load_clip(0)
+    with pytest.raises(ValueError, match="some clips have frames"):
+        ld.collate([with_f, with_f._replace(frames=None)])
+    assert "frames" in clip and clip["frames"].shape[1:] == (25, H, W, 3)

@@ -291,3 +291,35 @@ def test_latent_cache_matches_encoding_in_the_step_and_is_batch_independent():
         T.LatentCache(pcfg, tcfg, max_bytes=-1)
     with pytest.raises(ValueError, match="latent_logvar"):
         T.encode_batch(state.frozen, pcfg, tcfg, dict(cb, latent_logvar=cb["latent_logvar"][:, :3]), key)
+
+
+def test_latent_cache_fill_serves_batches_without_frames():
+    """fill() encodes every clip of a loader up front, bit for bit what a draw would encode; a
+    batch without frames is then answered from the cache, and a miss without frames is refused;
+    a cache that cannot hold them all says so and stops encoding."""
+    pcfg = _script().model_config("tiny", 8, 8)
+    tcfg = T.TrainConfig(width=8, height=8, batch_size=2, trainable="all")
+    from types import SimpleNamespace
+
+    from dreamitate_jax.video.pipeline import init_pipeline_params
+
+    vae = T.init_train_state(init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1)).frozen["vae"]
+    clips = np.random.default_rng(1).integers(0, 256, (5, 25, 8, 8, 3), dtype=np.uint8)
+    loader = SimpleNamespace(n_clips=5, batch_size=2, workers=2,
+                             load_clip=lambda i: SimpleNamespace(frames=clips[i]))
+    cache = T.LatentCache(pcfg, tcfg)
+    assert cache.fill(vae, loader)
+    assert cache.stats()["clips"] == 5 and cache.stats()["misses"] == 5
+    drawn = T.LatentCache(pcfg, tcfg)
+    ids = np.asarray([4, 0], np.int32)
+    want = drawn.latents(vae, {"frames": clips[ids], "clip_index": ids})
+    got = cache.latents(vae, {"clip_index": ids})
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert cache.stats()["hits"] == 2
+    with pytest.raises(ValueError, match="not cached"):
+        T.LatentCache(pcfg, tcfg).latents(vae, {"clip_index": ids})
+    one = cache.stats()["mbytes"] * 1e6 / 5
+    small = T.LatentCache(pcfg, tcfg, max_bytes=2.5 * one)
+    assert not small.fill(vae, loader)
+    assert small.stats()["clips"] == 2 and small.stats()["misses"] == 4  # stopped after the second chunk
