@@ -15,8 +15,10 @@ every UNet block on both sides (torch: ``enable_gradient_checkpointing()``; JAX:
 Per trainable subset (``attention``, ``all``) it prints step time (median of ``--steps``
 after ``--warmup``) and peak device memory, and for JAX also the compiled program's FLOPs and
 temp memory, beside the same numbers for a *naive* masked step (gradients of the whole UNet,
-then ``optax.multi_transform`` zeroing the frozen part) -- the split-tree step computes
-weight gradients only for trainable leaves, so its FLOPs / temp memory must be lower.
+then ``optax.multi_transform`` zeroing the frozen part). The split-tree step asks for weight
+gradients of the trainable leaves only. XLA's dead-code elimination can prune the frozen ones
+from the naive program too, since they feed nothing but the zeroing: on the tiny config (CPU,
+``attention``, no remat) the two programs' FLOPs and temp memory agree within 0.05%.
 Prints one JSON line per measurement (``--json FILE`` appends each as soon as it exists), with
 the worker's set-up times (``init_s``; JAX also ``lower_s``, ``compile_s``) and ``worker_s``.
 Each measurement runs in its own process whose progress (set-up phases, every step's time) is
