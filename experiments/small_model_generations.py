@@ -13,6 +13,11 @@ conditioning image).
     python experiments/small_model_generations.py --checkpoint assets/checkpoints/push_shape_small \\
         --data data/push_test --n 32 --out out/p5_generations
 
+``--data`` may also be the training episodes: the same measure on training clips (a multi-step
+episode gives one clip per recorded step) says how well the model fits what it saw, beside the
+test split's held-out shapes. A clip is compared at its last frame where the dream's tool is
+tracked and the demonstrator's tool is in the scene (it is parked out of view between steps).
+
 The same measurement on two references that need no UNet, to tell where a miss comes from:
 ``--source real`` tracks the test clips themselves (as the loader packs them at the model's size:
 the ceiling the tracker allows), ``--source vae --checkpoint VAE_PACK`` tracks their round trip
@@ -78,6 +83,7 @@ def main(argv=None) -> int:
     from dreamitate_jax.data.loader import ClipLoader
     from dreamitate_jax.policy import dreamitate as dp
     from dreamitate_jax.sim import tools
+    from dreamitate_jax.sim.demonstrator import PARK_POS
     from dreamitate_jax.tracking.mesh import load_mesh
     from dreamitate_jax.video import modelpack as MP
     from dreamitate_jax.video import pipeline as P
@@ -142,10 +148,15 @@ def main(argv=None) -> int:
         idx = arr["source_index"][i, 1:s]  # source frame of each tracked step
         T_w_c1 = np.asarray(rig.T_world_cam1)
         row = dict(episode=path.name, clip_start_s=clip_start_s[i], valid_frames=int(valid.sum()))
-        if valid.any():
-            k = int(np.nonzero(valid)[0][-1])
+        # the demonstrator's tool in the scene at that frame: in a multi-step episode it is parked
+        # (PARK_POS, 5 m up) between steps, so a clip's last frames may have no reference
+        demo_T = e.tool_poses.T_world_tool[np.asarray(idx, int), 0]
+        present = demo_T[:, 2, 3] < PARK_POS[2] - 1.0
+        row["demo_frames"] = int(present.sum())
+        if (valid & present).any():
+            k = int(np.nonzero(valid & present)[0][-1])
             T_dream = T_w_c1 @ np.asarray(tr.T_cam1_tool)[1 + k]
-            T_demo = e.tool_poses.T_world_tool[int(idx[k]), 0]
+            T_demo = demo_T[k]
             row.update(dist_m=float(np.linalg.norm(T_dream[:3, 3] - T_demo[:3, 3])), frame=int(1 + k),
                        dream_xyz=[round(float(x), 4) for x in T_dream[:3, 3]],
                        demo_xyz=[round(float(x), 4) for x in T_demo[:3, 3]])
