@@ -17,7 +17,21 @@ export WHL=${WHL:-.whl}
 source experiments/gpu/common.sh
 python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
 RUN=${RUN:-runs/small_job}
-RUN=$RUN DATA=${DATA:-data/push_ov_192} TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
+DATA=${DATA:-data/push_ov_192}
+# COLLECT_EPS=N: first collect N more training episodes here (scene seed COLLECT_SEED, default 1,
+# so new scenes; all cores; at most COLLECT_S s, default 600), resized to 192x112 and linked into
+# DATA as s<seed>_ep_*: on 2026-12-22 the model fitted its 968 training clips and did not
+# generalise to the test shapes
+if [ "${COLLECT_EPS:-0}" -gt 0 ]; then
+  seed=${COLLECT_SEED:-1}
+  timeout -k 30 -s INT "${COLLECT_S:-600}" python3 -m dreamitate_jax.cli collect --task push_shape --split train \
+    --episodes "$COLLECT_EPS" --seed "$seed" --out "/tmp/more_$seed" --size 384x224 --fps 6 --steps 3 --no-progress \
+    2>&1 | tee "$OUT/collect.log" | tail -3
+  python3 experiments/resize_episodes.py "/tmp/more_$seed" "/tmp/more_${seed}_192" --size 192x112 | tail -1
+  for d in "/tmp/more_${seed}_192"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$d" "$DATA/s${seed}_$(basename "$d")"; done
+  echo "training episodes: $(ls "$DATA" | wc -l)"
+fi
+RUN=$RUN DATA=$DATA TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
   bash experiments/gpu/train_small.sh
 [ -f "$RUN/pack/pipeline.json" ] || { echo "no pack exported"; exit 1; }

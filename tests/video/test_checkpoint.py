@@ -132,8 +132,10 @@ def test_sigkill_and_resume_matches_uninterrupted(tmp_path):
                        timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "done: step 6" in r.stdout
-    # steps 2-6 read the 3 clips' latents from the cache (what the resumed runs rebuild)
-    assert "latent cache: 3 clips" in r.stdout and "9 clips read from it, 3 encoded" in r.stdout, r.stdout
+    # the 3 clips' latents are encoded before step 1 (what the resumed runs rebuild), and all 6
+    # steps read them from the cache, with batches that carry no frames
+    assert "latent cache: 3 of 3 clips encoded" in r.stdout and "batches carry no frames" in r.stdout, r.stdout
+    assert "latent cache: 3 clips" in r.stdout and "12 clips read from it, 3 encoded" in r.stdout, r.stdout
     assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4, 6]
     assert list((a / "tb").glob("events.out.tfevents.*"))
 
