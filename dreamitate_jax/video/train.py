@@ -632,6 +632,8 @@ class LatentCache:
         and no step decodes a video again. Clips already cached are skipped."""
         from concurrent.futures import ThreadPoolExecutor
 
+        if not getattr(loader, "frames", True):
+            raise ValueError("LatentCache.fill: the loader must carry frames (ClipLoader(frames=True))")
         todo = [c for c in range(loader.n_clips) if c not in self._store]
         bs = max(int(loader.batch_size), 1)
         with ThreadPoolExecutor(max(int(workers or loader.workers), 1)) as pool:

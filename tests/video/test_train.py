@@ -319,6 +319,8 @@ def test_latent_cache_fill_serves_batches_without_frames():
     assert cache.stats()["hits"] == 2
     with pytest.raises(ValueError, match="not cached"):
         T.LatentCache(pcfg, tcfg).latents(vae, {"clip_index": ids})
+    with pytest.raises(ValueError, match="must carry frames"):
+        T.LatentCache(pcfg, tcfg).fill(vae, SimpleNamespace(frames=False, n_clips=5, batch_size=2, workers=1))
     one = cache.stats()["mbytes"] * 1e6 / 5
     small = T.LatentCache(pcfg, tcfg, max_bytes=2.5 * one)
     assert not small.fill(vae, loader)
