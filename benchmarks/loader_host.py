@@ -26,13 +26,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _rate(loader, batches: int, pool) -> float:
-    """Clips per second of ``batches`` consecutive batches (the loader's own thread pool)."""
-    loader._pool = pool  # make_batch maps the clips over it, as the producer thread does
-    t0 = time.perf_counter()
-    for s in range(batches):
-        loader.make_batch(s)
-    return batches * loader.batch_size / (time.perf_counter() - t0)
+def _rate(loader, first: int, batches: int, pool) -> float:
+    """Clips per second of batches ``first .. first + batches - 1``, the clips of each packed on
+    ``pool``'s threads as the loader's producer thread does (``make_batch`` maps over its pool)."""
+    loader._pool = pool
+    try:
+        t0 = time.perf_counter()
+        for s in range(first, first + batches):
+            loader.make_batch(s)
+        return batches * loader.batch_size / (time.perf_counter() - t0)
+    finally:
+        loader._pool = None
 
 
 def main(argv=None) -> int:
@@ -59,15 +63,9 @@ def main(argv=None) -> int:
         for name, loader in ways:
             t0 = time.perf_counter()
             if name != ways[0][0]:
-                _rate(loader, warm, pool)
+                _rate(loader, 0, warm, pool)
             warm_s = time.perf_counter() - t0
-            # time batches of a later epoch
-            loader._pool = pool
-            t0 = time.perf_counter()
-            for s in range(warm, warm + a.batches):
-                loader.make_batch(s)
-            rate = a.batches * a.batch / (time.perf_counter() - t0)
-            loader._pool = None
+            rate = _rate(loader, warm, a.batches, pool)  # batches of a later epoch
             row = dict(bench="loader_host", way=name, clips_per_s=round(rate, 1), warm_epoch_s=round(warm_s, 1),
                        clips=n_clips, batch=a.batch, workers=a.workers, size=a.size,
                        date=time.strftime("%Y-%m-%d"))
