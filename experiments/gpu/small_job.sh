@@ -31,6 +31,12 @@ if [ "${COLLECT_EPS:-0}" -gt 0 ]; then
   for d in "/tmp/more_${seed}_192"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$d" "$DATA/s${seed}_$(basename "$d")"; done
   echo "training episodes: $(ls "$DATA" | wc -l)"
 fi
+# MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
+# carried in a call of their own), linked into DATA as <folder>_ep_*
+for m in ${MORE_DATA:-}; do
+  for d in "$m"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
+  echo "training episodes with $m: $(ls "$DATA" | wc -l)"
+done
 RUN=$RUN DATA=$DATA TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
   bash experiments/gpu/train_small.sh
