@@ -293,13 +293,27 @@ class ClipLoader:
         ``frames=False`` without its frames, from memory after its first load)."""
         if not self.frames:
             clip = self._light.get(clip_index)
-            if clip is None:
-                clip = self._load_full(clip_index)._replace(frames=None)
-                self._light[clip_index] = clip  # a race only packs a clip twice
-            return clip
-        return self._load_full(clip_index)
+            return clip if clip is not None else self.load_full(clip_index)._replace(frames=None)
+        return self.load_full(clip_index)
 
-    def _load_full(self, clip_index: int) -> clips_mod.Clip:
+    def load_full(self, clip_index: int) -> clips_mod.Clip:
+        """Packed clip ``clip_index`` with its frames, whatever ``frames`` says; with
+        ``frames=False`` its frameless part is kept, so no batch packs this clip again (how
+        ``LatentCache.fill`` reads every clip once, for the encoder and the batches both)."""
+        clip = self._pack(clip_index)
+        if not self.frames:
+            self._light[clip_index] = clip._replace(frames=None)  # a race only packs a clip twice
+        return clip
+
+    def use_frames(self) -> None:
+        """Switch a ``frames=False`` loader to batches with frames (before iterating; e.g. when
+        not every clip's latents fit the cache), dropping the clips it kept."""
+        if self._thread is not None:
+            raise RuntimeError("ClipLoader.use_frames: the loader is already iterating")
+        self.frames = True
+        self._light.clear()
+
+    def _pack(self, clip_index: int) -> clips_mod.Clip:
         episode_index, start_s = self.clips[clip_index]
         info = self.infos[episode_index]
         spec = self.spec if self.spec is not None else clips_mod.task_spec(info.meta.task)

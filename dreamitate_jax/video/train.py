@@ -626,20 +626,18 @@ class LatentCache:
         return (np.stack([get(c)[0] for c in ids]), np.stack([get(c)[1] for c in ids]))
 
     def fill(self, vae_params, loader, workers: int | None = None) -> bool:
-        """Encode every clip of ``loader`` (a ``ClipLoader`` with frames) now, ``loader.batch_size``
-        at a time, with the clips packed on ``workers`` threads. True when all of them fit:
-        a loader made with ``frames=False`` over the same episodes then feeds the training,
-        and no step decodes a video again. Clips already cached are skipped."""
+        """Encode every clip of ``loader`` now, ``loader.batch_size`` at a time, the clips packed
+        on ``workers`` threads (``loader.load_full``). True when all of them fit: a loader made
+        with ``frames=False`` has then kept every clip's frameless part, and no step packs or
+        decodes a clip again. Clips already cached are skipped."""
         from concurrent.futures import ThreadPoolExecutor
 
-        if not getattr(loader, "frames", True):
-            raise ValueError("LatentCache.fill: the loader must carry frames (ClipLoader(frames=True))")
         todo = [c for c in range(loader.n_clips) if c not in self._store]
         bs = max(int(loader.batch_size), 1)
         with ThreadPoolExecutor(max(int(workers or loader.workers), 1)) as pool:
             for i in range(0, len(todo), bs):
                 ids = todo[i:i + bs]
-                frames = np.stack([c.frames for c in pool.map(loader.load_clip, ids)])
+                frames = np.stack([c.frames for c in pool.map(loader.load_full, ids)])
                 if len(ids) < bs:  # the encoder's one program shape: pad with the first clip
                     frames = np.concatenate([frames, np.repeat(frames[:1], bs - len(ids), 0)])
                 m, lv = jax.device_get(self._encode(vae_params, frames))

@@ -382,28 +382,27 @@ def main(argv=None) -> int:
         pcfg, tcfg, out_shardings=(S.tree_shardings(state, mesh), S.replicated(mesh)),
     )
     writer = T.EventWriter(out / "tb") if is_main else None
-    lcache, frames = None, True
-    if args.latent_cache_gb > 0 and jax.process_count() == 1:
-        # every clip's latents now, before the first step: when they all fit, the batches need
-        # no frames and no step decodes a video (the loader keeps the clips' small parts)
-        t_fill = time.time()
-        lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
-        fill_loader = ClipLoader(episodes, width=width, height=height, batch_size=tcfg.batch_size, seed=args.seed,
-                                 spec=spec, shuffle=False, workers=args.workers, cache_dir=args.cache_dir)
-        frames = not lcache.fill(state.frozen["vae"], fill_loader)
-        fill_loader.close()
-        if is_main:
-            st = lcache.stats()
-            print(f"latent cache: {st['clips']} of {fill_loader.n_clips} clips encoded in {time.time() - t_fill:.1f} s "
-                  f"({st['mbytes']:.0f} MB)" + ("; the rest are encoded when drawn" if frames else
-                                                "; batches carry no frames"), flush=True)
-    elif args.latent_cache_gb > 0 and is_main:
+    use_cache = args.latent_cache_gb > 0 and jax.process_count() == 1
+    if args.latent_cache_gb > 0 and not use_cache and is_main:
         print("latent cache: off (several processes)", flush=True)
     loader = ClipLoader(
         episodes, width=width, height=height, batch_size=tcfg.batch_size, seed=args.seed, spec=spec,
         start_step=loader_step, max_steps=loader_step + (tcfg.steps - start), prefetch=args.prefetch,
-        workers=args.workers, cache_dir=args.cache_dir, frames=frames,
+        workers=args.workers, cache_dir=args.cache_dir, frames=not use_cache,
     )
+    lcache = None
+    if use_cache:
+        # every clip's latents now, before the first step: when they all fit, the batches need
+        # no frames and no step packs a clip again (the loader keeps the clips' small parts)
+        t_fill = time.time()
+        lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
+        if not lcache.fill(state.frozen["vae"], loader):
+            loader.use_frames()
+        if is_main:
+            st = lcache.stats()
+            print(f"latent cache: {st['clips']} of {loader.n_clips} clips encoded in {time.time() - t_fill:.1f} s "
+                  f"({st['mbytes']:.0f} MB)" + ("; the rest are encoded when drawn" if loader.frames else
+                                                "; batches carry no frames"), flush=True)
     bar = None
     if is_main and not args.no_progress:
         from tqdm import tqdm

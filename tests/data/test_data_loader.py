@@ -235,6 +235,12 @@ def test_loader_without_frames_packs_each_clip_once(episode_root, monkeypatch):
         assert set(x.arrays) - set(y.arrays) == {"frames"}
         for k, v in y.arrays.items():
             np.testing.assert_array_equal(v, x.arrays[k])
+    # load_full (LatentCache.fill's read) packs a clip once for its frames and the batches both
+    calls.clear()
+    lo = _loader(episode_root, frames=False)
+    assert lo.load_full(2).frames is not None and lo.load_clip(2).frames is None and len(calls) == 1
+    lo.use_frames()
+    assert lo.load_clip(2).frames is not None and len(calls) == 2
     clip = full[0].arrays
     with_f = _loader(episode_root).load_clip(0)
     with pytest.raises(ValueError, match="some clips have frames"):

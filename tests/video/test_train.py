@@ -306,7 +306,7 @@ def test_latent_cache_fill_serves_batches_without_frames():
     vae = T.init_train_state(init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1)).frozen["vae"]
     clips = np.random.default_rng(1).integers(0, 256, (5, 25, 8, 8, 3), dtype=np.uint8)
     loader = SimpleNamespace(n_clips=5, batch_size=2, workers=2,
-                             load_clip=lambda i: SimpleNamespace(frames=clips[i]))
+                             load_full=lambda i: SimpleNamespace(frames=clips[i]))
     cache = T.LatentCache(pcfg, tcfg)
     assert cache.fill(vae, loader)
     assert cache.stats()["clips"] == 5 and cache.stats()["misses"] == 5
@@ -319,8 +319,6 @@ def test_latent_cache_fill_serves_batches_without_frames():
     assert cache.stats()["hits"] == 2
     with pytest.raises(ValueError, match="not cached"):
         T.LatentCache(pcfg, tcfg).latents(vae, {"clip_index": ids})
-    with pytest.raises(ValueError, match="must carry frames"):
-        T.LatentCache(pcfg, tcfg).fill(vae, SimpleNamespace(frames=False, n_clips=5, batch_size=2, workers=1))
     one = cache.stats()["mbytes"] * 1e6 / 5
     small = T.LatentCache(pcfg, tcfg, max_bytes=2.5 * one)
     assert not small.fill(vae, loader)
