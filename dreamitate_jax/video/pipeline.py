@@ -109,66 +109,64 @@ def pipeline_param_shapes(cfg: PipelineConfig) -> dict:
     """The three networks' param pytrees as ``jax.ShapeDtypeStruct`` (nothing computed or compiled)."""
     from . import unet as unet_lib
 
+    return {"unet": unet_lib.param_shapes(cfg.unet), **_frozen_shapes(cfg)}
+
+
+def _frozen_shapes(cfg: PipelineConfig) -> dict:
     f = cfg.vae.downsample_factor
     key = jax.random.PRNGKey(0)
     return {
-        "unet": unet_lib.param_shapes(cfg.unet),
         "vae": jax.eval_shape(lambda k: vae_lib.init_params(cfg.vae, k, image_hw=(2 * f, 2 * f), frames=1), key),
         "embedder": jax.eval_shape(lambda k: emb_lib.init_embedder(cfg.embedder, k), key),
     }
 
 
 def _fill_random(shapes, key):
-    """Params of these shapes from one normal draw per dtype, sliced, in one jitted program:
-    ``kernel`` ~ N(0, 1/fan_in) (LeCun normal), ``scale`` 1, ``mix_factor`` 0.5, ``bias`` 0, any
-    other float leaf (embeddings, CLIP's class token) ~ N(0, 0.02^2), integer leaves 0."""
+    """Params of these shapes in one jitted program, the scheme of :func:`.unet.init_params`
+    (one normal draw, sliced): ``kernel`` ~ N(0, 1/fan_in), ``scale`` 1, ``mix_factor`` 0.5,
+    ``bias`` 0; any other float leaf (embeddings, CLIP's class token) ~ N(0, 0.02^2); integer
+    leaves 0. Every drawn leaf is cast from the one float32 draw."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(shapes)
     names = [jax.tree_util.keystr(p) for p, _ in flat]
     leaves = [x for _, x in flat]
+    consts = {"['scale']": 1.0, "['mix_factor']": 0.5, "['bias']": 0.0}
 
-    def kind(name, x):
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            return "zeros"
-        for suffix, k in (("['kernel']", "kernel"), ("['scale']", "ones"), ("['mix_factor']", "half"), ("['bias']", "zeros")):
-            if name.endswith(suffix):
-                return k
-        return "small"
+    def std(name, x):  # None: a constant leaf
+        if not jnp.issubdtype(x.dtype, jnp.floating) or any(name.endswith(k) for k in consts):
+            return None
+        return 1.0 / math.sqrt(max(math.prod(x.shape[:-1]), 1)) if name.endswith("['kernel']") else 0.02
 
-    kinds = [kind(n, x) for n, x in zip(names, leaves)]
-    sizes = [int(math.prod(x.shape)) for x in leaves]
-    dtypes = sorted({jnp.dtype(x.dtype).name for x, k in zip(leaves, kinds) if k in ("kernel", "small")})
+    stds = [std(n, x) for n, x in zip(names, leaves)]
+    total = sum(math.prod(x.shape) for x, sd in zip(leaves, stds) if sd is not None)
 
     def build(key):
-        draws = {dt: jax.random.normal(jax.random.fold_in(key, i), (max(sum(
-            sz for x, k, sz in zip(leaves, kinds, sizes) if k in ("kernel", "small") and jnp.dtype(x.dtype).name == dt), 1),),
-            jnp.float32) for i, dt in enumerate(dtypes)}
-        offs = dict.fromkeys(dtypes, 0)
-        out = []
-        for x, k, sz in zip(leaves, kinds, sizes):
-            if k in ("kernel", "small"):
-                dt = jnp.dtype(x.dtype).name
-                z = draws[dt][offs[dt]:offs[dt] + sz].reshape(x.shape)
-                offs[dt] += sz
-                std = 1.0 / math.sqrt(max(math.prod(x.shape[:-1]), 1)) if k == "kernel" else 0.02
-                out.append((z * std).astype(x.dtype))
+        noise = jax.random.normal(key, (max(total, 1),), jnp.float32)
+        out, off = [], 0
+        for name, x, sd in zip(names, leaves, stds):
+            if sd is None:
+                val = next((v for k, v in consts.items() if name.endswith(k)), 0.0)
+                out.append(jnp.full(x.shape, val, x.dtype))
             else:
-                out.append(jnp.full(x.shape, {"ones": 1.0, "half": 0.5, "zeros": 0}[k], x.dtype))
+                size = math.prod(x.shape)
+                out.append((noise[off:off + size].reshape(x.shape) * sd).astype(x.dtype))
+                off += size
         return jax.tree_util.tree_unflatten(treedef, out)
 
     return jax.jit(build)(key)
 
 
 def random_pipeline_params(cfg: PipelineConfig, key) -> dict:
-    """Random params of the three networks for benchmarks at any size: the shapes of
-    :func:`init_pipeline_params` (from ``jax.eval_shape``), filled by one program per network.
+    """Random params of the three networks for benchmarks at any size, without compiling any
+    ``Module.init`` (:func:`init_pipeline_params` does: 28 s for the tiny VAE on a 2-core CPU,
+    minutes for the full config). The UNet's are :func:`.unet.init_params` (already one
+    program); the VAE's and the image encoder's follow its scheme on the shapes of
+    :func:`pipeline_param_shapes`, but are not those modules' own initialisers."""
+    from . import unet as unet_lib
 
-    :func:`init_pipeline_params` compiles each network's ``Module.init`` (28 s for the tiny VAE
-    on a 2-core CPU, minutes for the full config); the values here follow the same scheme
-    (LeCun-normal kernels, unit scales, zero biases) but are not the modules' own initialisers.
-    """
-    shapes = pipeline_param_shapes(cfg)
-    keys = jax.random.split(key, 3)
-    return {name: _fill_random(shapes[name], k) for name, k in zip(("unet", "vae", "embedder"), keys)}
+    ku, kv, ke = jax.random.split(key, 3)
+    shapes = _frozen_shapes(cfg)
+    return {"unet": unet_lib.init_params(cfg.unet, ku), "vae": _fill_random(shapes["vae"], kv),
+            "embedder": _fill_random(shapes["embedder"], ke)}
 
 
 def load_pipeline(path: str, num_frames: int = 25, split: int = 13, decode_chunk: int | None = 14,

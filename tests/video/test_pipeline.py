@@ -179,3 +179,14 @@ def test_fill_random_follows_the_leaf_names():
     # the kernel and the embedding come from disjoint slices of the draw
     assert abs(np.corrcoef(k.ravel()[:3200], e.ravel())[0, 1]) < 0.1
     assert p["steps"].dtype == jnp.int32 and np.all(np.asarray(p["steps"]) == 0)
+
+
+def test_random_pipeline_params_have_init_shapes():
+    from dreamitate_jax.video import embedder as E, vae as V
+    from dreamitate_jax.video.unet import UNetConfig
+
+    pcfg = P.PipelineConfig(UNetConfig.tiny(num_frames=T, cross_attention_dim=16), V.VAEConfig.tiny(), E.CLIPVisionConfig.tiny())
+    got = jax.eval_shape(lambda k: P.random_pipeline_params(pcfg, k), jax.random.PRNGKey(0))
+    want = jax.eval_shape(lambda k: P.init_pipeline_params(pcfg, k), jax.random.PRNGKey(0))
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), got, want)))
