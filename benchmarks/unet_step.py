@@ -36,6 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dreamitate_jax.video import kernels  # noqa: E402
 from dreamitate_jax.video import unet as unet_mod  # noqa: E402
 from dreamitate_jax.video import weights  # noqa: E402
 from dreamitate_jax.video.unet import (  # noqa: E402
@@ -69,7 +70,8 @@ def parse_args(argv=None):
                     help="also time ours with these variants in the same run, parts joined by '+': fast_norm, "
                          "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
                          "before), xla_short_attn (XLA attention for key sequences < 64), fused_qkv (self-attention's "
-                         "q, k, v as one matmul)")
+                         "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), "
+                         "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
     ap.add_argument("--hlo-out", default=None, metavar="PATH",
@@ -229,6 +231,10 @@ def main(argv=None):
                 kw["temporal_conv"] = "conv"
             elif part == "xla_attention":
                 kw["attention_impl"] = "xla"
+            elif part == "pallas_geglu":  # the fused Pallas GEGLU kernel (UNetConfig.geglu="pallas")
+                kw["geglu"] = "pallas"
+            elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
+                pass
             elif part in ("erfc_gelu", "xla_short_attn", "fused_qkv"):
                 pass  # module-level switches, set while this variant is traced (below)
             else:
@@ -236,7 +242,10 @@ def main(argv=None):
         vstep = jax.jit(lambda p, x, t, c, a, m=SpatioTemporalUNet(dataclasses.replace(cfg, **kw)):
                         m.apply({"params": p}, x, t, c, a))
         parts = v.split("+")
-        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV)
+        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS)
+        for part in parts:
+            if part.startswith("gb"):
+                kernels.GEGLU_BLOCKS = tuple(int(n) for n in part[2:].split("x"))
         if "erfc_gelu" in parts:  # the GEGLU's GELU as before session 31 (nn.gelu, through erfc)
             unet_mod.gelu_exact = lambda g: nn.gelu(g.astype(jnp.float32), approximate=False)
         if "xla_short_attn" in parts:  # XLA attention for the temporal (T-long) sequences
@@ -247,7 +256,7 @@ def main(argv=None):
         try:
             vc = vstep.lower(params, *xs).compile()
         finally:
-            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV = saved
+            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS = saved
         vcs = time.perf_counter() - t0
         v_ms, v_all = _median_ms(lambda: vc(params, *xs), args.iters, args.warmup, lambda o: o.block_until_ready())
         v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))

@@ -51,6 +51,8 @@ import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
 
+from .kernels import geglu_matmul
+
 __all__ = [
     "UNetConfig",
     "SpatioTemporalUNet",
@@ -110,6 +112,9 @@ class UNetConfig:
         last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
         "matmul" -- as three (C_in x C_out) matmuls over frame-shifted inputs summed in fp32
         (same params, same result).
+      geglu: "xla" (default) -- the feed-forwards' GEGLU as a GEMM then an elementwise kernel;
+        "pallas" -- one fused Pallas kernel (``kernels.geglu_matmul``: the (M, 2F) projection never
+        reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params.
     """
 
     in_channels: int = 8
@@ -134,6 +139,7 @@ class UNetConfig:
     attention_impl: str | None = "auto"
     fast_norm: bool = False
     temporal_conv: str = "conv2d"
+    geglu: str = "xla"
 
     def __post_init__(self):
         n = len(self.block_out_channels)
@@ -172,6 +178,8 @@ class UNetConfig:
         if self.temporal_conv not in ("conv", "conv2d", "matmul"):
             raise ValueError(
                 f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d' or 'matmul'")
+        if self.geglu not in ("xla", "pallas"):
+            raise ValueError(f"UNetConfig.geglu: {self.geglu!r}, expected 'xla' or 'pallas'")
         if self.attention_impl not in _ATTENTION_IMPLS:
             raise ValueError(f"UNetConfig.attention_impl: {self.attention_impl!r}, expected one of {_ATTENTION_IMPLS}")
         for name in ("dtype", "param_dtype"):
@@ -585,9 +593,11 @@ class Attention(nn.Module):
             v = dense(inner, "to_v")(ctx)
         Sk = k.shape[-2]
         if Sk == 1:
-            # softmax over a single key is exactly 1: the output is that key's value.
-            o = jnp.broadcast_to(v, lead + (1, inner))
-            o = jnp.broadcast_to(o, lead + (Sq, inner))
+            # softmax over a single key is exactly 1: every query's output is that key's value, so
+            # to_out runs on the one row and is broadcast afterwards (not a GEMM over Sq identical
+            # rows; q and its LayerNorm are then dead code for XLA).
+            out = dense(C, "to_out_0", bias=True)(v)
+            return jnp.broadcast_to(out, lead + (Sq, out.shape[-1]))
         else:
             k = jnp.broadcast_to(k, lead + (Sk, inner))
             v = jnp.broadcast_to(v, lead + (Sk, inner))
@@ -618,6 +628,19 @@ class _Kernel(nn.Module):
         return self.param("kernel", nn.initializers.lecun_normal(), (fan_in, self.features), self.param_dtype)
 
 
+class _DenseParams(nn.Module):
+    """The ``kernel`` and ``bias`` of an ``nn.Dense`` (same paths, shapes and initialisers),
+    returned rather than applied: lets :class:`GEGLU` hand them to the fused kernel."""
+
+    features: int
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, fan_in: int):
+        w = self.param("kernel", nn.initializers.lecun_normal(), (fan_in, self.features), self.param_dtype)
+        return w, self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
+
+
 class GEGLU(nn.Module):
     """diffusers ``GEGLU``: proj to 2*features, split (h, gate), h * gelu(gate) (exact erf gelu)."""
 
@@ -625,8 +648,13 @@ class GEGLU(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
+    impl: str = "xla"
+
     @nn.compact
     def __call__(self, x):
+        if self.impl == "pallas":
+            w, b = _DenseParams(2 * self.features, self.param_dtype, name="proj")(x.shape[-1])
+            return geglu_matmul(x.astype(self.dtype), w, b)
         h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
         h, gate = jnp.split(h, 2, axis=-1)
         return (h.astype(jnp.float32) * gelu_exact(gate)).astype(self.dtype)
@@ -650,11 +678,12 @@ class FeedForward(nn.Module):
     mult: int = 4
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    geglu: str = "xla"
 
     @nn.compact
     def __call__(self, x):
         inner = x.shape[-1] * self.mult
-        h = GEGLU(inner, self.dtype, self.param_dtype, name="net_0")(x)
+        h = GEGLU(inner, self.dtype, self.param_dtype, self.geglu, name="net_0")(x)
         return nn.Dense(self.dim_out, dtype=self.dtype, param_dtype=self.param_dtype, name="net_2")(h)
 
 
@@ -669,6 +698,7 @@ class BasicTransformerBlock(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
+    geglu: str = "xla"
 
     @nn.compact
     def __call__(self, x, context):
@@ -678,7 +708,8 @@ class BasicTransformerBlock(nn.Module):
         ln = lambda h, name: _layer_norm(h, name, self.param_dtype, self.dtype)  # noqa: E731
         x = x + Attention(name="attn1", **att)(ln(x, "norm1"))
         x = x + Attention(name="attn2", **att)(ln(x, "norm2"), context)
-        x = x + FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype, name="ff")(ln(x, "norm3"))
+        x = x + FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype, geglu=self.geglu,
+                            name="ff")(ln(x, "norm3"))
         return x
 
 
@@ -695,6 +726,7 @@ class TemporalBasicTransformerBlock(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
+    geglu: str = "xla"
 
     @nn.compact
     def __call__(self, x, context):
@@ -702,7 +734,8 @@ class TemporalBasicTransformerBlock(nn.Module):
         att = dict(heads=self.heads, dim_head=self.dim_head, dtype=self.dtype, param_dtype=self.param_dtype,
                    impl=self.impl)
         ln = lambda h, name: _layer_norm(h, name, self.param_dtype, self.dtype)  # noqa: E731
-        ff = lambda name: FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype, name=name)  # noqa: E731
+        ff = lambda name: FeedForward(C, dtype=self.dtype, param_dtype=self.param_dtype,  # noqa: E731
+                                      geglu=self.geglu, name=name)
         # time_mix_inner_dim == dim in SVD, so ff_in and ff are residual
         x = x + ff("ff_in")(ln(x, "norm_in"))
         h = jnp.swapaxes(ln(x, "norm1"), 1, 2)                      # (B, HW, T, C)
@@ -727,6 +760,7 @@ class TransformerSpatioTemporalModel(nn.Module):
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
     fast_norm: bool = False
+    geglu: str = "xla"
 
     @nn.compact
     def __call__(self, x, context):
@@ -744,7 +778,7 @@ class TransformerSpatioTemporalModel(nn.Module):
             timestep_embedding(jnp.arange(T), C)).astype(self.dtype)
         mixer = AlphaBlender(0.5, self.param_dtype, name="time_mixer")
         blk = dict(heads=self.heads, dim_head=dim_head, dtype=self.dtype, param_dtype=self.param_dtype,
-                   impl=self.impl)
+                   impl=self.impl, geglu=self.geglu)
         for i in range(self.num_layers):
             h = BasicTransformerBlock(name=f"transformer_blocks_{i}", **blk)(h, context)
             hm = TemporalBasicTransformerBlock(temporal_context=self.temporal_context,
@@ -804,7 +838,7 @@ class _Block(nn.Module):
                             cfg.fast_norm, cfg.temporal_conv, name=f"resnets_{i}")
         attn = lambda i: Tr(self.heads, self.transformer_layers, cfg.temporal_context,  # noqa: E731
                             cfg.norm_num_groups, dt, pdt, cfg.attention_impl, cfg.fast_norm,
-                            name=f"attentions_{i}")
+                            cfg.geglu, name=f"attentions_{i}")
         return res, attn, dt, pdt
 
     @nn.compact

@@ -26,6 +26,9 @@ for stage in ${STAGES:-track sim train unet}; do
     precision) cmd="python3 experiments/matmul_precision.py --n 4096 --out $OUT/matmul_precision.json";;  # IK under TF32 vs full f32
     # the full comparison (diffusers eager and torch.compile) with the untimed variants
     unetn) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --variants fused_qkv fast_norm+fused_qkv --out $OUT/unet_step.jsonl";;
+    geglu) cmd="python3 benchmarks/geglu_kernel.py --out $OUT/geglu_kernel.jsonl";;  # the fused Pallas GEGLU vs XLA at SVD's shapes
+    # ours with the Pallas GEGLU (GB: its blocks, e.g. 128x128x64x8x3) and the other variants vs diffusers eager
+    unetp) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants pallas_geglu ${GB:+pallas_geglu+gb$GB} fused_qkv fast_norm+xla_short_attn pallas_geglu${GB:++gb$GB}+fused_qkv+fast_norm+xla_short_attn --profile $OUT/unet_prof --profile-top 40 --out $OUT/unet_step.jsonl";;
     unetflags) cmd="bash experiments/gpu/unet_flags.sh";;  # ours under XLA flag sets (Triton GEMM fusion, cuBLASLt)
     *) echo "unknown stage $stage"; continue;;
   esac

@@ -187,6 +187,26 @@ def test_fast_norm_and_temporal_conv_variants_parity(ref, temporal_conv):
 
 
 @pytest.mark.parity
+@pytest.mark.parametrize("geglu", ["xla", "pallas"])
+def test_one_token_context_parity(ref, geglu):
+    """SVD's context is one CLIP token (L = 1): every cross-attention output is that token's value,
+    and our UNet projects the one row before broadcasting it. Checked against diffusers, shared
+    and per-frame, with both GEGLU implementations (the fused Pallas kernel runs in Pallas'
+    interpreter here)."""
+    model, d, _, _ = ref
+    cfg, params = weights.load_unet(d, geglu=geglu)
+    rng = np.random.default_rng(7)
+    x, ts, ctx, ids = _inputs(rng, B=2, T=3, H=6, W=8, L=1, D=32, per_frame=False)
+    want = _torch_ref(model, x, ts, ctx, ids)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+    pf = rng.standard_normal((2, 3, 1, 32)).astype(np.float32)
+    want = _torch_ref(model, x, ts, pf[:, 0], ids, per_frame_ctx=pf)
+    got = _ours(cfg, params, x, ts, pf, ids)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+
+
+@pytest.mark.parity
 def test_fused_qkv_switch_parity(ref, monkeypatch):
     """unet.FUSED_QKV (a benchmark switch: self-attention's q, k, v as one matmul of the three
     kernels side by side) keeps the param tree, takes two matmuls out of every self-attention

@@ -1,0 +1,132 @@
+"""Hand-fused GPU kernels for the video UNet (Pallas, Triton backend).
+
+``geglu_matmul(x, w, b)`` computes diffusers' GEGLU, ``h * gelu(gate)`` with ``[h | gate] = x @ w + b``,
+in one kernel. XLA runs it as a cuBLAS GEMM that writes the (M, 2F) projection to memory, then an
+elementwise kernel that reads it back and writes the (M, F) result. At SVD's top level (134,400
+tokens, F = 1,280) that is 1.4 GB of traffic per feed-forward that the product itself does not need;
+the UNet has 15 such feed-forwards per level. Here each program computes one (bm, bn) tile of both
+halves (two fp32 accumulators over the same x tile), adds the biases, applies the exact GELU and
+writes only the (bm, bn) tile of the result.
+
+The backward pass (``jax.custom_vjp``) recomputes the same function with XLA ops and
+differentiates that, so the kernel can be used in training too.
+
+On a backend other than GPU the kernel runs in Pallas' interpreter (tests); the UNet uses it only
+when asked (``UNetConfig.geglu="pallas"``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# (bm, bn, bk, num_warps, num_stages); the benchmark can override it per run.
+GEGLU_BLOCKS = (128, 64, 64, 4, 3)
+
+
+def geglu_reference(x, w, b, out_dtype=None):
+    """The same function in XLA ops, fp32 accumulation and epilogue: the kernel's reference and its
+    backward pass. x (..., K), w (K, 2F), b (2F,) -> (..., F)."""
+    out_dtype = out_dtype or x.dtype
+    hg = jax.lax.dot_general(x, w.astype(x.dtype), (((x.ndim - 1,), (0,)), ((), ())),
+                             preferred_element_type=jnp.float32) + b.astype(jnp.float32)
+    h, g = jnp.split(hg, 2, axis=-1)
+    return (h * _gelu(g)).astype(out_dtype)
+
+
+def _gelu(g):
+    return 0.5 * g * (1.0 + jax.lax.erf(g * np.float32(0.7071067811865476)))
+
+
+def _kernel(x_ref, wh_ref, wg_ref, bh_ref, bg_ref, o_ref, *, k_steps: int, bk: int):
+    from jax.experimental import pallas as pl
+
+    bm, bn = o_ref.shape
+
+    def body(i, accs):
+        acc_h, acc_g = accs
+        xs = x_ref[:, pl.ds(i * bk, bk)]
+        acc_h += jnp.dot(xs, wh_ref[pl.ds(i * bk, bk), :], preferred_element_type=jnp.float32)
+        acc_g += jnp.dot(xs, wg_ref[pl.ds(i * bk, bk), :], preferred_element_type=jnp.float32)
+        return acc_h, acc_g
+
+    zero = jnp.zeros((bm, bn), jnp.float32)
+    acc_h, acc_g = jax.lax.fori_loop(0, k_steps, body, (zero, zero))
+    h = acc_h + bh_ref[...].astype(jnp.float32)[None, :]
+    g = acc_g + bg_ref[...].astype(jnp.float32)[None, :]
+    o_ref[...] = (h * _gelu(g)).astype(o_ref.dtype)
+
+
+def _pallas_geglu(x2, w, b, blocks, interpret: bool):
+    from jax.experimental import pallas as pl
+
+    M, K = x2.shape
+    F = w.shape[1] // 2
+    bm, bn, bk, warps, stages = blocks
+    bn = min(bn, F)
+    bk = min(bk, K)
+    if F % bn or K % bk:
+        raise ValueError(f"geglu_matmul: blocks bn={bn}, bk={bk} must divide F={F}, K={K}")
+    Mp = -(-M // bm) * bm
+    if Mp != M:  # rows past the end are computed on zeros and dropped
+        x2 = jnp.pad(x2, ((0, Mp - M), (0, 0)))
+    nj = F // bn
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=stages)
+    out = pl.pallas_call(
+        functools.partial(_kernel, k_steps=K // bk, bk=bk),
+        out_shape=jax.ShapeDtypeStruct((Mp, F), x2.dtype),
+        grid=(Mp // bm, nj),
+        in_specs=[
+            pl.BlockSpec((bm, K), lambda i, j: (i, 0)),
+            pl.BlockSpec((K, bn), lambda i, j: (0, j)),        # the h half of w
+            pl.BlockSpec((K, bn), lambda i, j: (0, j + nj)),   # the gate half
+            pl.BlockSpec((bn,), lambda i, j: (j,)),
+            pl.BlockSpec((bn,), lambda i, j: (j + nj,)),
+        ],
+        out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
+        interpret=interpret,
+        **kw,
+    )(x2, w, w, b, b)
+    return out[:M] if Mp != M else out
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _geglu(x, w, b, blocks, interpret):
+    lead = x.shape[:-1]
+    out = _pallas_geglu(x.reshape(-1, x.shape[-1]), w.astype(x.dtype), b, blocks, interpret)
+    return out.reshape(lead + (out.shape[-1],))
+
+
+def _geglu_fwd(x, w, b, blocks, interpret):
+    return _geglu(x, w, b, blocks, interpret), (x, w, b)
+
+
+def _geglu_bwd(blocks, interpret, res, g):
+    x, w, b = res
+    _, vjp = jax.vjp(geglu_reference, x, w, b)
+    return vjp(g)
+
+
+_geglu.defvjp(_geglu_fwd, _geglu_bwd)
+
+
+def geglu_matmul(x, w, b, *, blocks=None, interpret: bool | None = None):
+    """Fused GEGLU: ``h * gelu(gate)``, ``[h | gate] = x @ w + b``, exact (erf) GELU, fp32
+    accumulation and epilogue, result in x's dtype.
+
+    x (..., K); w (K, 2F), cast to x's dtype; b (2F,). ``blocks`` = (bm, bn, bk, num_warps,
+    num_stages), default :data:`GEGLU_BLOCKS`; ``interpret`` defaults to True off GPU.
+    Differentiable (the backward pass differentiates :func:`geglu_reference`)."""
+    if w.ndim != 2 or w.shape[0] != x.shape[-1] or w.shape[1] % 2 or b.shape != (w.shape[1],):
+        raise ValueError(f"geglu_matmul: x {x.shape}, w {w.shape}, b {b.shape}: expected x (..., K), "
+                         "w (K, 2F), b (2F,)")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    return _geglu(x, w, b, tuple(blocks or GEGLU_BLOCKS), bool(interpret))
