@@ -255,6 +255,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         try:
             vc = vstep.lower(params, *xs).compile()
+        except Exception as e:  # one variant failing to build must not lose the others' figures
+            print(f"ours variant {v}: failed to build: {type(e).__name__}: {str(e)[:400]}", flush=True)
+            variants[v] = dict(error=f"{type(e).__name__}: {str(e)[:400]}")
+            continue
         finally:
             unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS = saved
         vcs = time.perf_counter() - t0

@@ -41,6 +41,28 @@ def _gelu(g):
     return 0.5 * g * (1.0 + jax.lax.erf(g * np.float32(0.7071067811865476)))
 
 
+# Abramowitz & Stegun 7.1.26: erf(x) = 1 - t (a1 + t (a2 + ... + t a5)) exp(-x^2), t = 1 / (1 + p x),
+# x >= 0, odd extension; |error| <= 1.5e-7. Pallas' Triton lowering has no erf primitive.
+_AS_P = np.float32(0.3275911)
+_AS_A = tuple(np.float32(a) for a in (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429))
+
+
+def erf_kernel_approx(x):
+    """erf in ops every Pallas backend lowers (exp, division, polynomials), fp32, |error| <= 1.5e-7."""
+    x = x.astype(jnp.float32)
+    ax = jnp.abs(x)
+    t = 1.0 / (1.0 + _AS_P * ax)
+    poly = _AS_A[4]
+    for a in _AS_A[3::-1]:
+        poly = a + t * poly
+    y = 1.0 - t * poly * jnp.exp(-ax * ax)
+    return jnp.where(x < 0, -y, y)
+
+
+def _gelu_kernel(g):
+    return 0.5 * g * (1.0 + erf_kernel_approx(g * np.float32(0.7071067811865476)))
+
+
 def _kernel(x_ref, wh_ref, wg_ref, bh_ref, bg_ref, o_ref, *, k_steps: int, bk: int):
     from jax.experimental import pallas as pl
 
@@ -57,7 +79,7 @@ def _kernel(x_ref, wh_ref, wg_ref, bh_ref, bg_ref, o_ref, *, k_steps: int, bk: i
     acc_h, acc_g = jax.lax.fori_loop(0, k_steps, body, (zero, zero))
     h = acc_h + bh_ref[...].astype(jnp.float32)[None, :]
     g = acc_g + bg_ref[...].astype(jnp.float32)[None, :]
-    o_ref[...] = (h * _gelu(g)).astype(o_ref.dtype)
+    o_ref[...] = (h * _gelu_kernel(g)).astype(o_ref.dtype)
 
 
 def _pallas_geglu(x2, w, b, blocks, interpret: bool):

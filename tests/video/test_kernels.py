@@ -56,3 +56,16 @@ def test_geglu_matmul_bad_shapes():
         geglu_matmul(jnp.asarray(x), jnp.asarray(w[:, :-1]), jnp.asarray(b[:-1]))
     with pytest.raises(ValueError, match="must divide"):
         geglu_matmul(jnp.asarray(x), jnp.asarray(w), jnp.asarray(b), blocks=(16, 48, 32, 4, 3))
+
+
+def test_erf_kernel_approx_matches_scipy():
+    from scipy.special import erf
+
+    from dreamitate_jax.video.kernels import erf_kernel_approx
+
+    x = np.concatenate([np.linspace(-6, 6, 20001), np.random.default_rng(1).standard_normal(5000) * 3])
+    got = np.asarray(erf_kernel_approx(jnp.asarray(x, jnp.float32)), np.float64)
+    # A&S's 1.5e-7 plus fp32 rounding of 1 - t p(t) exp(-x^2) (largest near |x| = 0.2)
+    assert np.max(np.abs(got - erf(x.astype(np.float32).astype(np.float64)))) < 1e-6
+    neg = np.asarray(erf_kernel_approx(jnp.asarray(-x, jnp.float32)), np.float64)
+    np.testing.assert_array_equal(neg, -got)  # odd
