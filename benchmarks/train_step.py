@@ -30,12 +30,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+# The torch worker starts JAX's GPU backend too (to pick its device): JAX must not take 75% of
+# the card up front there; the JAX worker's peak is read from its allocator's statistics.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def _configs(small: bool):

@@ -152,7 +152,9 @@ def _fill_random(shapes, key):
                 off += size
         return jax.tree_util.tree_unflatten(treedef, out)
 
-    return jax.jit(build)(key)
+    from .unet import build_on_host
+
+    return build_on_host(build, key)
 
 
 def random_pipeline_params(cfg: PipelineConfig, key) -> dict:

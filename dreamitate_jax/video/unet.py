@@ -1006,7 +1006,22 @@ def init_params(cfg: UNetConfig, key) -> dict:
                 out.append(jnp.zeros(x.shape, pdt))
         return jax.tree_util.tree_unflatten(treedef, out)
 
-    return jax.jit(build)(key)
+    return build_on_host(build, key)
+
+
+def build_on_host(build, key):
+    """``jax.jit(build)(key)`` compiled for and run on the host CPU, the result placed on the
+    default device. The one-draw init programs slice one normal vector into hundreds of leaves;
+    XLA's GPU compiler fuses those slices into one kernel with that many outputs: for the full
+    SVD UNet it compiled for 5 min 54 s on an H100 and then ptxas failed (2026-12-23). The CPU
+    backend compiles the same program in seconds; threefry gives the same bits on any backend."""
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        return jax.jit(build)(key)
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        out = jax.jit(build)(jax.device_put(key, cpu))
+    return jax.device_put(out, dev)
 
 
 def param_shapes(cfg: UNetConfig) -> dict:
