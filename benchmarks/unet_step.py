@@ -69,7 +69,8 @@ def parse_args(argv=None):
     ap.add_argument("--variants", nargs="*", default=[], metavar="V",
                     help="also time ours with these variants in the same run, parts joined by '+': fast_norm, "
                          "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
-                         "before), xla_short_attn (XLA attention for key sequences < 64), fused_qkv (self-attention's "
+                         "before), xla_short_attn (XLA attention for key sequences < 64, now the default), "
+                         "cudnn_short_attn (cuDNN for them, where even), fused_qkv (self-attention's "
                          "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), "
                          "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
@@ -235,7 +236,7 @@ def main(argv=None):
                 kw["geglu"] = "pallas"
             elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
                 pass
-            elif part in ("erfc_gelu", "xla_short_attn", "fused_qkv"):
+            elif part in ("erfc_gelu", "xla_short_attn", "cudnn_short_attn", "fused_qkv"):
                 pass  # module-level switches, set while this variant is traced (below)
             else:
                 raise SystemExit(f"--variants: unknown part {part!r}")
@@ -250,6 +251,8 @@ def main(argv=None):
             unet_mod.gelu_exact = lambda g: nn.gelu(g.astype(jnp.float32), approximate=False)
         if "xla_short_attn" in parts:  # XLA attention for the temporal (T-long) sequences
             unet_mod.CUDNN_MIN_KV_LEN = 64
+        if "cudnn_short_attn" in parts:  # cuDNN for the temporal sequences too (even lengths only)
+            unet_mod.CUDNN_MIN_KV_LEN = 0
         if "fused_qkv" in parts:  # self-attention's q, k, v as one matmul (unet.FUSED_QKV)
             unet_mod.FUSED_QKV = True
         t0 = time.perf_counter()

@@ -373,19 +373,26 @@ def _upsample_nearest(x, size: tuple[int, int]):
 # projection reads the activations on its own. Read at trace time.
 FUSED_QKV = False
 
-# "auto" attention keeps XLA's for key sequences shorter than this (the temporal attention
-# attends over T = 14-25 frames; cuDNN's flash kernels tile keys by 64-128). 0: cuDNN for all.
-CUDNN_MIN_KV_LEN = 0
+# "auto" attention keeps XLA's for key sequences shorter than this: the temporal attention,
+# over T = 14-25 frames (cuDNN's flash kernels tile keys by 64-128). Measured on an H100, full
+# SVD step: 108.88 ms against 109.14 with cuDNN for all (2026-12-23), 109.77 against 110.54
+# (2026-12-22). 0: cuDNN wherever it applies.
+CUDNN_MIN_KV_LEN = 64
 
 
-def _resolve_attention_impl(impl: str | None, dtype, head_dim: int, kv_len: int = 1 << 30) -> str:
+def _resolve_attention_impl(impl: str | None, dtype, head_dim: int, kv_len: int = 1 << 30,
+                            q_len: int = 1 << 30) -> str:
     if impl in ("xla", "cudnn"):
         return impl
     # None / "auto": cuDNN flash attention where it applies, else XLA. (jax's own
-    # implementation=None currently always means XLA.)
+    # implementation=None currently always means XLA.) Odd lengths go to XLA: cuDNN's training
+    # path refuses them ("Unsupported sequence length Q 25, KV 25", jax 0.11.2), and under
+    # jax.checkpoint that refusal comes when the backward pass is built, past the fallback below.
     if (
         jax.default_backend() == "gpu"
         and kv_len >= CUDNN_MIN_KV_LEN
+        and kv_len % 2 == 0
+        and q_len % 2 == 0
         and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
         and head_dim % 8 == 0
         and head_dim <= 128
@@ -605,7 +612,7 @@ class Attention(nn.Module):
             q4 = q.reshape(n, Sq, self.heads, self.dim_head)
             k4 = k.reshape(n, Sk, self.heads, self.dim_head)
             v4 = v.reshape(n, Sk, self.heads, self.dim_head)
-            impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head, Sk)
+            impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head, Sk, Sq)
             try:
                 o = jax.nn.dot_product_attention(q4, k4, v4, implementation=impl)
             except NotImplementedError:
