@@ -1,9 +1,13 @@
 """The fused Pallas GEGLU (``video.kernels.geglu_matmul``) against XLA's GEMM + elementwise GELU, at
 the feed-forward shapes of the full SVD UNet (25 frames at 768x448, batch 1), bf16.
 
-For each (M tokens, K channels, F = 4K) shape: XLA's time (``geglu_reference`` under jit, what
-``UNetConfig.geglu="xla"`` runs), the kernel's time for each block configuration, and each one's
-relative L2 error against the fp32 reference. The last line weighs each shape by how many
+For each (M tokens, K channels, F = 4K) shape: XLA's time for the UNet's own form (what
+``UNetConfig.geglu="xla"`` runs: ``nn.Dense`` in bf16, so the GEMM writes the (M, 2F) projection
+in bf16, then the fp32 GELU and product), XLA's time for ``geglu_reference`` (fp32 accumulation
+and fp32 projection, the kernel's numerics), the kernel's time for each block configuration,
+and each one's relative L2 error against the fp32 reference. Savings are counted against the
+UNet's form. (The first GPU run, 2026-12-23, had only the fp32 form, which writes twice the
+bytes: it overstated the kernel's gain, see benchmarks/RESULTS.md.) The last line weighs each shape by how many
 feed-forwards the UNet runs at it (15 per level, 3 in the mid block) and prints the estimated
 saving per UNet step for the best configuration. Appends one JSON line to --out.
 
@@ -27,7 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dreamitate_jax.video.kernels import geglu_matmul, geglu_reference  # noqa: E402
+from dreamitate_jax.video.kernels import _gelu, geglu_matmul, geglu_reference  # noqa: E402
 
 # (M, K, F, count per UNet step): SVD-XT at 25 x 56 x 96 latents; each spatio-temporal transformer
 # has three feed-forwards (spatial ff, temporal ff_in and ff); 5 transformers per level, 1 mid.
@@ -35,6 +39,13 @@ SVD_SHAPES = [(134400, 320, 1280, 15), (33600, 640, 2560, 15), (8400, 1280, 5120
 SMALL_SHAPES = [(300, 64, 256, 1), (96, 128, 512, 1)]
 DEFAULT_BLOCKS = ["128x64x64x4x3", "128x128x64x8x3", "128x128x32x4x4", "64x128x64x4x3", "128x256x64x8x3",
                   "256x128x64x8x3"]
+
+
+def unet_form(x, w, b):
+    """The UNet's XLA GEGLU: the projection in x's dtype (bf16), then h * gelu(gate) in fp32."""
+    hg = jnp.dot(x, w.astype(x.dtype)) + b.astype(x.dtype)
+    h, g = jnp.split(hg, 2, axis=-1)
+    return (h.astype(jnp.float32) * _gelu(g.astype(jnp.float32))).astype(x.dtype)
 
 
 def _median_ms(fn, iters, warmup):
@@ -70,10 +81,14 @@ def main(argv=None):
         b = jnp.asarray(0.1 * rng.standard_normal((2 * F,)), jnp.bfloat16)
         ref = np.asarray(geglu_reference(x.astype(jnp.float32), w.astype(jnp.float32), b.astype(jnp.float32)))
         rel = lambda o: float(np.linalg.norm(np.asarray(o, np.float32) - ref) / np.linalg.norm(ref))  # noqa: E731
-        xla = jax.jit(geglu_reference)
+        xla = jax.jit(unet_form)
         xla_ms = _median_ms(lambda: xla(x, w, b), iters, warmup)
-        row = dict(M=M, K=K, F=F, count=count, xla_ms=round(xla_ms, 4), xla_rel_l2=rel(xla(x, w, b)), pallas={})
-        print(f"M={M} K={K} F={F} (x{count}): xla {xla_ms:.3f} ms (rel L2 {row['xla_rel_l2']:.1e})", flush=True)
+        xla32 = jax.jit(geglu_reference)
+        xla32_ms = _median_ms(lambda: xla32(x, w, b), iters, warmup)
+        row = dict(M=M, K=K, F=F, count=count, xla_ms=round(xla_ms, 4), xla_rel_l2=rel(xla(x, w, b)),
+                   xla_fp32_ms=round(xla32_ms, 4), xla_fp32_rel_l2=rel(xla32(x, w, b)), pallas={})
+        print(f"M={M} K={K} F={F} (x{count}): xla (UNet form) {xla_ms:.3f} ms (rel L2 {row['xla_rel_l2']:.1e}); "
+              f"xla fp32 projection {xla32_ms:.3f} ms (rel L2 {row['xla_fp32_rel_l2']:.1e})", flush=True)
         for blk in blocks:
             cfg = tuple(int(n) for n in blk.split("x"))
             fn = jax.jit(lambda x, w, b, cfg=cfg: geglu_matmul(x, w, b, blocks=cfg))

@@ -13,6 +13,11 @@ differentiates that, so the kernel can be used in training too.
 
 On a backend other than GPU the kernel runs in Pallas' interpreter (tests); the UNet uses it only
 when asked (``UNetConfig.geglu="pallas"``).
+
+Measured on an H100 (2026-12-23, benchmarks/RESULTS.md): in the full SVD step it is *slower*
+than XLA's cuBLAS GEMM + fused GELU, 117.9 against 109.1 ms, although it removes the ~9 ms of
+GELU passes: its Triton GEMM (~180 TFLOP/s at the top level's K = 320) loses more than that
+to cuBLAS. Hence not the default; it is the starting point for a faster epilogue-fused GEMM.
 """
 
 from __future__ import annotations

@@ -114,7 +114,8 @@ class UNetConfig:
         (same params, same result).
       geglu: "xla" (default) -- the feed-forwards' GEGLU as a GEMM then an elementwise kernel;
         "pallas" -- one fused Pallas kernel (``kernels.geglu_matmul``: the (M, 2F) projection never
-        reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params.
+        reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params. Slower on an H100
+        (117.9 against 109.1 ms for the full step, 2026-12-23): not the default.
     """
 
     in_channels: int = 8
