@@ -37,8 +37,12 @@ from dreamitate_jax.video.kernels import _gelu, geglu_matmul, geglu_reference  #
 # has three feed-forwards (spatial ff, temporal ff_in and ff); 5 transformers per level, 1 mid.
 SVD_SHAPES = [(134400, 320, 1280, 15), (33600, 640, 2560, 15), (8400, 1280, 5120, 15), (2100, 1280, 5120, 3)]
 SMALL_SHAPES = [(300, 64, 256, 1), (96, 128, 512, 1)]
-DEFAULT_BLOCKS = ["128x64x64x4x3", "128x128x64x8x3", "128x128x32x4x4", "64x128x64x4x3", "128x256x64x8x3",
-                  "256x128x64x8x3"]
+# 2026-12-23 (H100): 128x128x64x8x3 best at three of four shapes; 128x256x64x8x3 over the shared
+# memory; 4 warps with two 128x128 accumulators, and 256-row tiles, slow. With three stages a
+# 128x128x64 program takes 147 KB of shared memory, one program per SM: fewer stages (two per SM)
+# and a smaller k-step are the next to try.
+DEFAULT_BLOCKS = ["128x128x64x8x3", "128x128x64x8x2", "128x128x32x8x3", "128x64x64x8x2", "128x64x64x4x2",
+                  "64x128x64x4x2", "128x64x64x4x3"]
 
 
 def unet_form(x, w, b):

@@ -18,6 +18,8 @@ for stage in ${STAGES:-track sim train unet}; do
     simsweep) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape sweeping rotation scooping --batch 1024 4096 16384 --steps 200";;
     ik) cmd="python3 benchmarks/ik_trajectory.py --batch 4096";;  # trajectory IK: compile, one, vmapped over trials
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
+    # the whole UNet trained, both frameworks (JAX's compile alone is over 200 s); give it TMO_trainall=560
+    trainall) cmd="python3 benchmarks/train_step.py --trainable all --frameworks jax torch+diffusers --worker-timeout 420 --json $OUT/train_step.jsonl";;
     gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline
     unet) cmd="python3 benchmarks/unet_step.py --out $OUT/unet_step.jsonl";;
     unetq) cmd="python3 benchmarks/unet_step.py --skip-torch --variants fast_norm+matmul --out $OUT/unet_step.jsonl";;  # ours: default vs both variants
