@@ -294,3 +294,24 @@ def test_bad_inputs_raise():
         UNetConfig.tiny(num_attention_heads=(3, 4))
     with pytest.raises(ValueError, match="_class_name"):
         UNetConfig.from_diffusers_config({"_class_name": "UNet2DConditionModel"})
+
+
+def test_auto_attention_routes_what_cudnn_training_refuses_to_xla(monkeypatch):
+    """On a GPU, "auto" gives cuDNN the spatial attention of the full SVD step (even lengths of 84
+    tokens and more) and XLA the temporal attention (T = 25 frames: odd, which cuDNN's training
+    path refuses -- jax 0.11.2 raised it when the backward pass of a rematerialised block was
+    built, past the forward-time fallback -- and short, which XLA runs faster)."""
+    from dreamitate_jax.video import unet as U
+
+    monkeypatch.setattr(U.jax, "default_backend", lambda: "gpu")
+    pick = functools.partial(U._resolve_attention_impl, "auto", jnp.bfloat16, 64)
+    for hw in (5376, 1344, 336, 84):  # 56x96 latents and their three halvings
+        assert pick(hw, hw) == "cudnn"
+    assert pick(25, 25) == "xla"      # temporal, 25 frames
+    assert pick(14, 14) == "xla"      # temporal, 14 frames (SVD): short
+    assert pick(65, 65) == "xla"      # odd
+    assert pick(128, 25) == "xla"     # odd query length
+    assert U._resolve_attention_impl("auto", jnp.float32, 64, 128, 128) == "xla"  # fp32: no flash kernel
+    assert U._resolve_attention_impl("cudnn", jnp.bfloat16, 64, 25, 25) == "cudnn"  # asked for: as asked
+    monkeypatch.setattr(U, "CUDNN_MIN_KV_LEN", 0)
+    assert pick(14, 14) == "cudnn" and pick(25, 25) == "xla"
