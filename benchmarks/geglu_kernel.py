@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dreamitate_jax.video.kernels import _gelu, geglu_matmul, geglu_reference  # noqa: E402
+from dreamitate_jax.video.kernels import geglu_matmul, geglu_reference, gelu_exact  # noqa: E402
 
 # (M, K, F, count per UNet step): SVD-XT at 25 x 56 x 96 latents; each spatio-temporal transformer
 # has three feed-forwards (spatial ff, temporal ff_in and ff); 5 transformers per level, 1 mid.
@@ -49,7 +49,7 @@ def unet_form(x, w, b):
     """The UNet's XLA GEGLU: the projection in x's dtype (bf16), then h * gelu(gate) in fp32."""
     hg = jnp.dot(x, w.astype(x.dtype)) + b.astype(x.dtype)
     h, g = jnp.split(hg, 2, axis=-1)
-    return (h.astype(jnp.float32) * _gelu(g.astype(jnp.float32))).astype(x.dtype)
+    return (h.astype(jnp.float32) * gelu_exact(g)).astype(x.dtype)
 
 
 def _median_ms(fn, iters, warmup):

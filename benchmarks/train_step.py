@@ -159,7 +159,6 @@ def bench_jax(pcfg, tcfg, batch, steps, warmup, naive=True):
 
 def bench_torch(pcfg, tcfg, batch, steps, warmup, small):
     import diffusers
-    import numpy as np
     import torch
 
     from _diffusers_ref import diffusers_modules

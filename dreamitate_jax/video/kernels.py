@@ -39,11 +39,18 @@ def geglu_reference(x, w, b, out_dtype=None):
     hg = jax.lax.dot_general(x, w.astype(x.dtype), (((x.ndim - 1,), (0,)), ((), ())),
                              preferred_element_type=jnp.float32) + b.astype(jnp.float32)
     h, g = jnp.split(hg, 2, axis=-1)
-    return (h * _gelu(g)).astype(out_dtype)
+    return (h * gelu_exact(g)).astype(out_dtype)
 
 
-def _gelu(g):
-    return 0.5 * g * (1.0 + jax.lax.erf(g * np.float32(0.7071067811865476)))
+def gelu_exact(x):
+    """The exact (erf) GELU, x * (1 + erf(x / sqrt 2)) / 2, in fp32 (torch's formula).
+
+    ``nn.gelu(approximate=False)`` computes the same through ``erfc``, which XLA expands into
+    both of its branches (a polynomial and an exp-based tail) at every element: on an H100 the
+    GEGLU elementwise kernels of the full SVD step took ~15 ms of 123 (benchmarks/RESULTS.md).
+    ``erf`` is a single rational approximation, so the kernel is bound by memory instead."""
+    x = x.astype(jnp.float32)
+    return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(0.7071067811865476)))
 
 
 # Abramowitz & Stegun 7.1.26: erf(x) = 1 - t (a1 + t (a2 + ... + t a5)) exp(-x^2), t = 1 / (1 + p x),

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
 
-from .kernels import geglu_matmul
+from .kernels import geglu_matmul, gelu_exact
 
 __all__ = [
     "UNetConfig",
@@ -666,17 +666,6 @@ class GEGLU(nn.Module):
         h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
         h, gate = jnp.split(h, 2, axis=-1)
         return (h.astype(jnp.float32) * gelu_exact(gate)).astype(self.dtype)
-
-
-def gelu_exact(x):
-    """The exact (erf) GELU, x * (1 + erf(x / sqrt 2)) / 2, in fp32 (torch's formula).
-
-    ``nn.gelu(approximate=False)`` computes the same through ``erfc``, which XLA expands into
-    both of its branches (a polynomial and an exp-based tail) at every element: on an H100 the
-    GEGLU elementwise kernels of the full SVD step took ~15 ms of 123 (benchmarks/RESULTS.md).
-    ``erf`` is a single rational approximation, so the kernel is bound by memory instead."""
-    x = x.astype(jnp.float32)
-    return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(0.7071067811865476)))
 
 
 class FeedForward(nn.Module):
