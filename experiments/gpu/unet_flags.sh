@@ -7,10 +7,13 @@ OUT=${OUT:-out/gpu}
 mkdir -p "$OUT"
 # Leads (2026-12-23 profile, H100): Triton GEMM fusion could pull the GEGLU's GELU into the
 # next GEMM's prologue (~9 ms of GELU passes a step); command buffers for the library calls
-# could close some of the ~6.5 ms between device time (102.6 ms) and wall time (109.1 ms).
+# could close some of the ~6.5 ms between device time (102.6 ms) and wall time (109.1 ms): the
+# library calls are in XLA's default command-buffer types already, so the sets are graphs for
+# short runs of commands too, and no command buffers at all (what the default ones are worth).
 FLAGSETS=${FLAGSETS:-"
 --xla_gpu_triton_gemm_any=true
---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL
+--xla_gpu_graph_min_graph_size=1
+--xla_gpu_enable_command_buffer=
 --xla_gpu_enable_cublaslt=true"}
 run() {
   echo "== XLA_FLAGS='$1'"
