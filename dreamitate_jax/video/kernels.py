@@ -28,8 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# (bm, bn, bk, num_warps, num_stages); the benchmark can override it per run.
-GEGLU_BLOCKS = (128, 64, 64, 4, 3)
+# (bm, bn, bk, num_warps, num_stages); the benchmark can override it per run. The best of the
+# block sweep on an H100 at three of SVD's four feed-forward shapes (benchmarks/RESULTS.md).
+GEGLU_BLOCKS = (128, 128, 64, 8, 3)
 
 
 def geglu_reference(x, w, b, out_dtype=None):

@@ -376,8 +376,8 @@ FUSED_QKV = False
 
 # "auto" attention keeps XLA's for key sequences shorter than this: the temporal attention,
 # over T = 14-25 frames (cuDNN's flash kernels tile keys by 64-128). Measured on an H100, full
-# SVD step: 108.88 ms against 109.14 with cuDNN for all (2026-12-23), 109.77 against 110.54
-# (2026-12-22). 0: cuDNN wherever it applies.
+# SVD step with fast_norm: 109.77 ms against 110.54 with cuDNN for all (2026-12-22). 0: cuDNN
+# wherever it applies (odd lengths still excepted, below).
 CUDNN_MIN_KV_LEN = 64
 
 
@@ -625,27 +625,19 @@ class Attention(nn.Module):
 
 
 class _Kernel(nn.Module):
-    """The ``kernel`` of a bias-free ``nn.Dense`` (same path, shape and initialiser), returned
-    rather than applied: lets :class:`Attention` concatenate ``to_q`` / ``to_k`` / ``to_v``."""
+    """The ``kernel`` (and with ``use_bias`` the ``bias``) of an ``nn.Dense`` (same paths, shapes
+    and initialisers), returned rather than applied: lets :class:`Attention` concatenate ``to_q`` /
+    ``to_k`` / ``to_v`` and :class:`GEGLU` hand its projection to the fused kernel."""
 
     features: int
     param_dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, fan_in: int):
-        return self.param("kernel", nn.initializers.lecun_normal(), (fan_in, self.features), self.param_dtype)
-
-
-class _DenseParams(nn.Module):
-    """The ``kernel`` and ``bias`` of an ``nn.Dense`` (same paths, shapes and initialisers),
-    returned rather than applied: lets :class:`GEGLU` hand them to the fused kernel."""
-
-    features: int
-    param_dtype: Any = jnp.float32
+    use_bias: bool = False
 
     @nn.compact
     def __call__(self, fan_in: int):
         w = self.param("kernel", nn.initializers.lecun_normal(), (fan_in, self.features), self.param_dtype)
+        if not self.use_bias:
+            return w
         return w, self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
 
 
@@ -661,7 +653,7 @@ class GEGLU(nn.Module):
     @nn.compact
     def __call__(self, x):
         if self.impl == "pallas":
-            w, b = _DenseParams(2 * self.features, self.param_dtype, name="proj")(x.shape[-1])
+            w, b = _Kernel(2 * self.features, self.param_dtype, use_bias=True, name="proj")(x.shape[-1])
             return geglu_matmul(x.astype(self.dtype), w, b)
         h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
         h, gate = jnp.split(h, 2, axis=-1)
