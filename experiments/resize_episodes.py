@@ -22,6 +22,7 @@ def main(argv=None) -> int:
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--size", default="192x112", help="WIDTHxHEIGHT")
+    p.add_argument("--workers", type=int, default=1, help="processes (each episode is resized by one)")
     a = p.parse_args(argv)
     from dreamitate_jax.data import episode as ep
 
@@ -35,14 +36,17 @@ def main(argv=None) -> int:
     dst = Path(a.dst)
     dst.mkdir(parents=True, exist_ok=True)
     ep.remove_stale_tmp(dst)
-    done = skipped = 0
-    for src in listing.complete:
-        out = dst / Path(src).name
-        if out.exists():
-            skipped += 1
-            continue
-        ep.resize_episode(src, out, w, h)
-        done += 1
+    todo = [(src, dst / Path(src).name) for src in listing.complete if not (dst / Path(src).name).exists()]
+    skipped = len(listing.complete) - len(todo)
+    if a.workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(a.workers) as pool:
+            pool.starmap(ep.resize_episode, [(s, o, w, h) for s, o in todo], chunksize=4)
+    else:
+        for src, out in todo:
+            ep.resize_episode(src, out, w, h)
+    done = len(todo)
     print(f"{done} episodes resized to {w}x{h} in {dst} ({skipped} already there)")
     return 0
 

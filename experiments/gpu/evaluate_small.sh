@@ -6,7 +6,7 @@ cd "$(dirname "$0")/../.." && source experiments/gpu/common.sh
 CK=${CK:-assets/checkpoints/push_shape_small}
 if [ "${P5:-1}" != 0 ]; then
 timeout -k 30 -s INT ${GEN_TIMEOUT:-150} python3 experiments/small_model_generations.py --checkpoint "$CK" \
-  --data data/push_test --n 32 --out "$OUT/p5" --batch 16 --strips 4 2>&1 | tee "$OUT/p5.log" | tail -25
+  --data "${TEST_DATA:-data/push_test}" --n 32 --out "$OUT/p5" --batch 16 --strips 4 2>&1 | tee "$OUT/p5.log" | tail -25
 echo "p5 rc=$? at $(elapsed) s"
 # the device returns at most 8 files: each result folder comes back as one archive
 tar czf "$OUT/p5.tgz" -C "$OUT" p5 && rm -rf "$OUT/p5"

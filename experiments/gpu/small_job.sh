@@ -3,10 +3,12 @@
 # the P7 evaluation, as one job of JOB_SECONDS (default 1600) that outlives one device call:
 #   bash experiments/gpu/detach.sh start small bash experiments/gpu/small_job.sh
 #   bash experiments/gpu/detach.sh wait small 570 'pack.tar.*'      (each later call)
-# Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test, .whl (MJX for P7) and .gl.
+# Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test (or TEST_EPS=48 collects it
+# here), .whl (MJX for P7; without P7, MuJoCo and trimesh suffice) and .gl.
 # (The full-config train-step benchmark is stage `train` of benchmarks.sh, a call of its own: on
 # 2026-12-22 its first of four measurements did not finish in 240 s.)
-# TRAIN_S: the training's own budget (start-up, compile and export included; default 850).
+# TRAIN_S: the training's own budget (start-up, compile and export included; default: what is
+# left of JOB_SECONDS but P5_RESERVE).
 cd "$(dirname "$0")/../.." || exit 1
 T_JOB=$(date +%s)
 DEADLINE=$(( T_JOB + ${JOB_SECONDS:-1600} ))
@@ -18,18 +20,53 @@ source experiments/gpu/common.sh
 python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
 RUN=${RUN:-runs/small_job}
 DATA=${DATA:-data/push_ov_192}
+# TEST_EPS=N: collect the P5 test split here first (N episodes, seed 0, 384x224: the same scenes
+# as a CPU collection) into TEST_DATA (default data/push_test) when that is not carried
+export TEST_DATA=${TEST_DATA:-data/push_test}
+if [ "${TEST_EPS:-0}" -gt 0 ] && [ ! -d "$TEST_DATA" ]; then
+  timeout -k 30 -s INT 300 python3 -m dreamitate_jax.cli collect --task push_shape --split test --episodes "$TEST_EPS" \
+    --out "$TEST_DATA" --size 384x224 --fps 6 --workers "${COLLECT_WORKERS:-13}" --no-progress 2>&1 | tail -1
+  echo "test split collected after $(( $(date +%s) - T_JOB )) s"
+fi
+# WARM=1: compile the UNet's train step while the episodes below are collected. The same
+# training call on 40 of the carried episodes runs in the background, writes its compiled
+# programs to the persistent compilation cache and is stopped at its first step; the real run
+# then reads them (the step's program does not depend on the number of clips). Its compile had
+# taken 146-202 s of each job (2026-12-22).
+WARM_PID=
+if [ -n "${WARM:-}" ]; then
+  rm -rf /tmp/warm_data /tmp/warm_run && mkdir -p /tmp/warm_data /tmp/warm_out
+  for d in $(ls "$DATA" | head -40); do ln -sfn "$(cd "$DATA/$d" && pwd)" "/tmp/warm_data/$d"; done
+  OUT=/tmp/warm_out XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 RUN=/tmp/warm_run DATA=/tmp/warm_data TOTAL=3000 NO_VAE_CKPT=1 \
+    EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
+    setsid bash experiments/gpu/train_small.sh > /tmp/warm_out/job.log 2>&1 &
+  WARM_PID=$!
+  ( t=0; until grep -q "first step" /tmp/warm_out/train.log 2>/dev/null || [ $t -ge 900 ]; do sleep 2; t=$((t + 2)); done
+    grep -h "first step" /tmp/warm_out/train.log
+    # KILL, not INT: nothing of the warm-up is kept but the cache (written before the step ran);
+    # the pattern matches its timeout and python (timeout runs in a process group of its own)
+    pkill -KILL -f "train_small_push.py --data /tmp/warm_data" ) &
+fi
 # COLLECT_EPS=N: first collect N more training episodes here (scene seed COLLECT_SEED, default 1,
-# so new scenes; all cores; at most COLLECT_S s, default 600), resized to 192x112 and linked into
-# DATA as s<seed>_ep_*: on 2026-12-22 the model fitted its 968 training clips and did not
-# generalise to the test shapes
+# so new scenes; COLLECT_WORKERS processes, default 13; at most COLLECT_S s, default 600), resized
+# to 192x112 and linked into DATA as s<seed>_ep_*: on 2026-12-22 the model fitted its 968
+# training clips and did not generalise to the test shapes
 if [ "${COLLECT_EPS:-0}" -gt 0 ]; then
   seed=${COLLECT_SEED:-1}
   timeout -k 30 -s INT "${COLLECT_S:-600}" python3 -m dreamitate_jax.cli collect --task push_shape --split train \
-    --episodes "$COLLECT_EPS" --seed "$seed" --out "/tmp/more_$seed" --size 384x224 --fps 6 --steps 3 --no-progress \
-    2>&1 | tee "$OUT/collect.log" | tail -3
-  python3 experiments/resize_episodes.py "/tmp/more_$seed" "/tmp/more_${seed}_192" --size 192x112 | tail -1
+    --episodes "$COLLECT_EPS" --seed "$seed" --out "/tmp/more_$seed" --size 384x224 --fps 6 --steps 3 \
+    --workers "${COLLECT_WORKERS:-13}" --no-progress 2>&1 | tee "$OUT/collect.log" | tail -3
+  echo "collected $(ls -d /tmp/more_$seed/ep_* 2>/dev/null | wc -l) episodes after $(( $(date +%s) - T_JOB )) s"
+  python3 experiments/resize_episodes.py "/tmp/more_$seed" "/tmp/more_${seed}_192" --size 192x112 --workers 16 | tail -1
   for d in "/tmp/more_${seed}_192"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$d" "$DATA/s${seed}_$(basename "$d")"; done
-  echo "training episodes: $(ls "$DATA" | wc -l)"
+  echo "training episodes: $(ls "$DATA" | wc -l) after $(( $(date +%s) - T_JOB )) s"
+fi
+if [ -n "$WARM_PID" ]; then
+  # the warm-up must be gone (its GPU memory freed) before the real run starts: it gets at most
+  # WARM_WAIT s (default 150) more to reach its first step
+  t=0; while kill -0 "$WARM_PID" 2>/dev/null && [ $t -lt "${WARM_WAIT:-150}" ]; do sleep 2; t=$((t + 2)); done
+  pkill -KILL -f "train_small_push.py --data /tmp/warm_data"; wait "$WARM_PID"; echo "warm-up: $(grep -h "first step" /tmp/warm_out/train.log || echo 'no first step'; tail -2 /tmp/warm_out/job.log)"
+  cp /tmp/warm_out/train.log "$OUT/warm_train.log" 2>/dev/null
 fi
 # MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
 # carried in a call of their own), linked into DATA as <folder>_ep_*
@@ -37,7 +74,10 @@ for m in ${MORE_DATA:-}; do
   for d in "$m"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
   echo "training episodes with $m: $(ls "$DATA" | wc -l)"
 done
-RUN=$RUN DATA=$DATA TOTAL=${TRAIN_S:-850} NO_VAE_CKPT=1 \
+# TRAIN_S: unset, what is left of JOB_SECONDS but P5_RESERVE s (default 180) for the P5 measure
+TRAIN_S=${TRAIN_S:-$(( DEADLINE - $(date +%s) - ${P5_RESERVE:-180} ))}
+echo "training for $TRAIN_S s from $(( $(date +%s) - T_JOB )) s"
+RUN=$RUN DATA=$DATA TOTAL=$TRAIN_S NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
   bash experiments/gpu/train_small.sh
 [ -f "$RUN/pack/pipeline.json" ] || { echo "no pack exported"; exit 1; }
