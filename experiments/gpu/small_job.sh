@@ -84,7 +84,8 @@ RUN=$RUN DATA=$DATA TOTAL=$TRAIN_S NO_VAE_CKPT=1 \
 left=$(( DEADLINE - $(date +%s) ))
 echo "training done; $left s of the job left"
 # P5 first (the model's own figure), then P7 in what is left
-CK=$RUN/pack P7=0 GEN_TIMEOUT=${GEN_TIMEOUT:-240} bash experiments/gpu/evaluate_small.sh
+# (P5=0: not here; e.g. measured on a CPU from the returned pack, when device time is short)
+[ "${P5:-1}" != 0 ] && CK=$RUN/pack P7=0 GEN_TIMEOUT=${GEN_TIMEOUT:-240} bash experiments/gpu/evaluate_small.sh
 left=$(( DEADLINE - $(date +%s) - 15 ))
 if [ "$left" -gt "${P7_MIN_S:-240}" ]; then
   # evaluate_small.sh runs P5 again unless told otherwise: call the P7 half directly
