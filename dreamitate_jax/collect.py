@@ -22,6 +22,7 @@ OSMesa / EGL contexts do not survive ``fork``), each with its own MuJoCo rendere
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -169,6 +170,26 @@ def _worker(args):
     return collect_one(**args)
 
 
+@contextlib.contextmanager
+def worker_environment():
+    """The environment the collection's worker processes start with (spawned processes copy it):
+    JAX on the CPU, unless ``JAX_PLATFORMS`` is set. Their JAX work is a few small arrays per
+    episode (the rig, the poses). On a GPU machine each worker had initialised the GPU and
+    preallocated most of its free memory, the workers after the first ran out of it, and the
+    collection ended with no episode (2026-12-23, H100, 13 workers). Restored on exit."""
+    keys = ("JAX_PLATFORMS",)
+    old = {k: os.environ.get(k) for k in keys}
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: int = 0, workers: int | None = None,
             fps: float = 30.0, size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, progress: bool = True,
             hand: bool = True, target_overlay: bool = True, steps: int = 1) -> list[dict]:
@@ -217,7 +238,7 @@ def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: 
                     bar.update(1)
         else:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(n_workers, maxtasksperchild=16) as pool:
+            with worker_environment(), ctx.Pool(n_workers, maxtasksperchild=16) as pool:
                 for r in pool.imap_unordered(_worker, jobs):
                     results.append(r)
                     if bar is not None:

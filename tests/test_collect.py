@@ -147,3 +147,21 @@ def test_multi_step_push_collect_gives_one_clip_per_step(tmp_path):
     assert c.source_index[0] == int(round(starts[-1] * 6))
     with pytest.raises(ValueError, match="--steps"):
         col.collect("sweeping", "train", 1, tmp_path / "sw", steps=2, progress=False)
+
+
+def test_collection_workers_run_jax_on_the_cpu(monkeypatch):
+    # spawned workers copy the parent's environment: inside the context JAX_PLATFORMS is cpu
+    # (a GPU machine's workers must not each preallocate the GPU), a user's setting is kept,
+    # and the parent's environment is restored on exit
+    import os
+
+    from dreamitate_jax.collect import worker_environment
+
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    with worker_environment():
+        assert os.environ["JAX_PLATFORMS"] == "cpu"
+    assert "JAX_PLATFORMS" not in os.environ
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+    with worker_environment():
+        assert os.environ["JAX_PLATFORMS"] == "cuda"
+    assert os.environ["JAX_PLATFORMS"] == "cuda"
