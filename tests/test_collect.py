@@ -160,6 +160,11 @@ def test_collection_workers_run_jax_on_the_cpu(monkeypatch):
     monkeypatch.delenv("JAX_PLATFORMS", raising=False)
     with worker_environment():
         assert os.environ["JAX_PLATFORMS"] == "cpu"
+        # what a spawned worker of the collection's pool sees
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(1) as pool:
+            assert pool.apply(os.getenv, ("JAX_PLATFORMS",)) == "cpu"
     assert "JAX_PLATFORMS" not in os.environ
     monkeypatch.setenv("JAX_PLATFORMS", "cuda")
     with worker_environment():
