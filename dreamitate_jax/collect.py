@@ -177,17 +177,15 @@ def worker_environment():
     episode (the rig, the poses). On a GPU machine each worker had initialised the GPU and
     preallocated most of its free memory, the workers after the first ran out of it, and the
     collection ended with no episode (2026-12-23, H100, 13 workers). Restored on exit."""
-    keys = ("JAX_PLATFORMS",)
-    old = {k: os.environ.get(k) for k in keys}
+    old = os.environ.get("JAX_PLATFORMS")
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     try:
         yield
     finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        if old is None:
+            os.environ.pop("JAX_PLATFORMS", None)
+        else:
+            os.environ["JAX_PLATFORMS"] = old
 
 
 def collect(task: str, split: str, episodes: int, out: str | os.PathLike, seed: int = 0, workers: int | None = None,

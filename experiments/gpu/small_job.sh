@@ -34,6 +34,8 @@ fi
 # then reads them (the step's program does not depend on the number of clips). Its compile had
 # taken 146-202 s of each job (2026-12-22).
 WARM_PID=
+# matches the warm-up's timeout and python (timeout runs in a process group of its own)
+WARM_PAT="train_small_push.py --data /tmp/warm_data"
 if [ -n "${WARM:-}" ]; then
   rm -rf /tmp/warm_data /tmp/warm_run && mkdir -p /tmp/warm_data /tmp/warm_out
   for d in $(ls "$DATA" | head -40); do ln -sfn "$(cd "$DATA/$d" && pwd)" "/tmp/warm_data/$d"; done
@@ -43,9 +45,8 @@ if [ -n "${WARM:-}" ]; then
   WARM_PID=$!
   ( t=0; until grep -q "first step" /tmp/warm_out/train.log 2>/dev/null || [ $t -ge 900 ]; do sleep 2; t=$((t + 2)); done
     grep -h "first step" /tmp/warm_out/train.log
-    # KILL, not INT: nothing of the warm-up is kept but the cache (written before the step ran);
-    # the pattern matches its timeout and python (timeout runs in a process group of its own)
-    pkill -KILL -f "train_small_push.py --data /tmp/warm_data" ) &
+    # KILL, not INT: nothing of the warm-up is kept but the cache (written before the step ran)
+    pkill -KILL -f "$WARM_PAT" ) &
 fi
 # COLLECT_EPS=N: first collect N more training episodes here (scene seed COLLECT_SEED, default 1,
 # so new scenes; COLLECT_WORKERS processes, default 13; at most COLLECT_S s, default 600), resized
@@ -65,7 +66,7 @@ if [ -n "$WARM_PID" ]; then
   # the warm-up must be gone (its GPU memory freed) before the real run starts: it gets at most
   # WARM_WAIT s (default 150) more to reach its first step
   t=0; while kill -0 "$WARM_PID" 2>/dev/null && [ $t -lt "${WARM_WAIT:-150}" ]; do sleep 2; t=$((t + 2)); done
-  pkill -KILL -f "train_small_push.py --data /tmp/warm_data"; wait "$WARM_PID"; echo "warm-up: $(grep -h "first step" /tmp/warm_out/train.log || echo 'no first step'; tail -2 /tmp/warm_out/job.log)"
+  pkill -KILL -f "$WARM_PAT"; wait "$WARM_PID"; echo "warm-up: $(grep -h "first step" /tmp/warm_out/train.log || echo 'no first step'; tail -2 /tmp/warm_out/job.log)"
   cp /tmp/warm_out/train.log "$OUT/warm_train.log" 2>/dev/null
 fi
 # MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
