@@ -17,7 +17,11 @@ DEADLINE=$(( T_JOB + ${JOB_SECONDS:-1600} ))
 # common.sh now also reuses an earlier install in /tmp/site)
 export WHL=${WHL:-.whl}
 source experiments/gpu/common.sh
-python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
+# MuJoCo and trimesh are needed to collect episodes and for P5 / P7, not to train: a job that only
+# trains (P5=0, no collection, P7 out of reach) runs without their wheels, leaving the call's room for data
+if [ "${P5:-1}" != 0 ] || [ "${COLLECT_EPS:-0}" -gt 0 ] || [ "${TEST_EPS:-0}" -gt 0 ] || [ "${P7_MIN_S:-240}" -lt 100000 ]; then
+  python3 -c "import mujoco, trimesh" || { echo "mujoco / trimesh not importable"; exit 1; }
+fi
 RUN=${RUN:-runs/small_job}
 DATA=${DATA:-data/push_ov_192}
 # TEST_EPS=N: collect the P5 test split here first (N episodes, seed 0, 384x224: the same scenes
