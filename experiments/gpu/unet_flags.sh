@@ -15,9 +15,13 @@ FLAGSETS=${FLAGSETS:-"
 --xla_gpu_graph_min_graph_size=1
 --xla_gpu_enable_command_buffer=
 --xla_gpu_enable_cublaslt=true"}
+# REF_TORCH=1: the default-flags run also times diffusers eager (needs diffusers, e.g. WHL=.whl_diff
+# installed by common.sh), so that the ratio to the reference comes from the same machine and call
 run() {
+  local torch=--skip-torch
+  [ -n "${REF_TORCH:-}" ] && [ -z "$1" ] && torch=--skip-compile
   echo "== XLA_FLAGS='$1'"
-  env XLA_FLAGS="$1" python3 benchmarks/unet_step.py --skip-torch --out "$OUT/unet_flags.jsonl" "${@:2}" 2>&1 \
+  env XLA_FLAGS="$1" python3 benchmarks/unet_step.py $torch --out "$OUT/unet_flags.jsonl" "${@:2}" 2>&1 \
     | grep -E '^\{|ms|rror' | tail -5
 }
 run "" "$@"

@@ -1,0 +1,96 @@
+"""Split folders of episodes into chunk folders of at most ``--max-mb`` each, for the GPU machine.
+
+One device call carries at most 64 MiB, the working tree included (with the committed model
+pack, about 42 MB), so a training set of thousands of episodes goes over in several calls made
+one after the other while the machine is warm: chunk ``k1`` with the call that starts the job,
+``k2``, ``k3``, ... each with a short call of its own, which copies it into ``/tmp`` for the job's
+``MORE_DATA``. The chunks hold hard links (no copy); an episode's name in a chunk is the
+``--prefix`` of its source folder plus its own name, so episodes of several collections (which
+all count from ``ep_000000``) do not collide. Only complete episodes (with ``meta.json``) go in.
+
+    python experiments/chunk_episodes.py data/push_ov_192 data/push_s2_192 --prefix "" s2_ \\
+        --out data --max-mb 24.9
+
+prints one line per chunk (folder, episodes, bytes). ``--out`` must not hold ``k*`` folders
+already (each run writes a fresh set).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+DIR_OVERHEAD = 4096  # what a folder entry costs in a transfer's accounting, roughly
+
+
+def episode_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+
+
+def plan_chunks(items: list[tuple[Path, str, int]], max_bytes: int) -> list[list[tuple[Path, str, int]]]:
+    """Greedy, in order: a new chunk starts when the next episode would pass ``max_bytes``."""
+    chunks: list[list[tuple[Path, str, int]]] = []
+    size = 0
+    for it in items:
+        cost = it[2] + DIR_OVERHEAD
+        if cost > max_bytes:
+            raise ValueError(f"{it[0]}: one episode ({cost} bytes) is larger than a chunk ({max_bytes})")
+        if not chunks or size + cost > max_bytes:
+            chunks.append([])
+            size = 0
+        chunks[-1].append(it)
+        size += cost
+    return chunks
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("src", nargs="+", help="episode folders (each holding ep_* folders)")
+    p.add_argument("--prefix", nargs="*", default=None,
+                   help="one name prefix per source (default: none for the first, s<i>_ for the others)")
+    p.add_argument("--out", required=True, help="where the chunk folders k1, k2, ... go")
+    p.add_argument("--max-mb", type=float, default=24.9, help="chunk size limit in MB (10^6 bytes)")
+    a = p.parse_args(argv)
+    prefixes = a.prefix if a.prefix is not None else [""] + [f"s{i}_" for i in range(1, len(a.src))]
+    if len(prefixes) != len(a.src):
+        raise SystemExit(f"--prefix: {len(prefixes)} given for {len(a.src)} sources")
+    items: list[tuple[Path, str, int]] = []
+    seen: set[str] = set()
+    for src, pre in zip(a.src, prefixes):
+        d = Path(src)
+        if not d.is_dir():
+            raise SystemExit(f"{src}: not a folder")
+        for e in sorted(d.iterdir()):
+            if not (e / "meta.json").is_file():
+                continue  # incomplete (a collection still writing it) or not an episode
+            name = pre + e.name
+            if name in seen:
+                raise SystemExit(f"{name}: two sources give this name; pass distinct --prefix values")
+            seen.add(name)
+            items.append((e, name, episode_bytes(e)))
+    if not items:
+        raise SystemExit("no complete episodes in the sources")
+    out = Path(a.out)
+    stale = sorted(out.glob("k[0-9]*")) if out.is_dir() else []
+    if stale:
+        raise SystemExit(f"{out}: holds chunk folders already ({', '.join(s.name for s in stale[:3])}); remove them first")
+    try:
+        chunks = plan_chunks(items, int(a.max_mb * 1e6))
+    except ValueError as e:
+        raise SystemExit(str(e))
+    for k, chunk in enumerate(chunks, 1):
+        cdir = out / f"k{k}"
+        for src, name, _ in chunk:
+            dst = cdir / name
+            dst.mkdir(parents=True)
+            for f in src.iterdir():
+                if f.is_file():
+                    os.link(f, dst / f.name)
+        print(f"{cdir} {len(chunk)} {sum(c[2] + DIR_OVERHEAD for c in chunk)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

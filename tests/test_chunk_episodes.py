@@ -1,0 +1,56 @@
+"""experiments/chunk_episodes.py: chunks under the size limit, every complete episode once, no collisions."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("chunk_episodes", ROOT / "experiments" / "chunk_episodes.py")
+ce = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(ce)
+
+
+def _episodes(root: Path, sizes, incomplete=()):
+    for i, n in enumerate(sizes):
+        d = root / f"ep_{i:06d}"
+        d.mkdir(parents=True)
+        (d / "cam1.mp4").write_bytes(b"x" * n)
+        if i not in incomplete:
+            (d / "meta.json").write_text("{}")
+
+
+def test_chunks_respect_limit_and_hold_every_complete_episode(tmp_path, capsys):
+    _episodes(tmp_path / "a", [3000, 5000, 2000, 7000], incomplete=(2,))
+    _episodes(tmp_path / "b", [4000, 4000])
+    limit = 13000  # bytes; each episode also costs DIR_OVERHEAD
+    rc = ce.main([str(tmp_path / "a"), str(tmp_path / "b"), "--prefix", "", "s2_",
+                  "--out", str(tmp_path / "out"), "--max-mb", str(limit / 1e6)])
+    assert rc == 0
+    chunks = sorted((tmp_path / "out").glob("k*"))
+    names = sorted(e.name for c in chunks for e in c.iterdir())
+    # ep_000002 of "a" has no meta.json: left out; "b" episodes carry the prefix
+    assert names == ["ep_000000", "ep_000001", "ep_000003", "s2_ep_000000", "s2_ep_000001"]
+    for c in chunks:
+        total = sum(ce.episode_bytes(e) + ce.DIR_OVERHEAD for e in c.iterdir())
+        assert total <= limit
+    # the folders follow the greedy plan of the same sizes, in order
+    plan = ce.plan_chunks([(Path("x"), "x", n) for n in (3000, 5000, 7000, 4000, 4000)], limit)
+    assert [len(c) for c in plan] == [len(list(c.iterdir())) for c in chunks]
+    # hard links: same inode as the source
+    src = tmp_path / "a" / "ep_000000" / "cam1.mp4"
+    linked = next(p for p in (tmp_path / "out").glob("k*/ep_000000/cam1.mp4"))
+    assert linked.stat().st_ino == src.stat().st_ino
+    assert len(capsys.readouterr().out.strip().splitlines()) == len(chunks)
+
+
+def test_refuses_collisions_stale_chunks_and_oversized_episodes(tmp_path):
+    _episodes(tmp_path / "a", [100])
+    _episodes(tmp_path / "b", [100])
+    with pytest.raises(SystemExit, match="two sources give this name"):
+        ce.main([str(tmp_path / "a"), str(tmp_path / "b"), "--prefix", "", "", "--out", str(tmp_path / "o")])
+    (tmp_path / "o2" / "k1").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="chunk folders already"):
+        ce.main([str(tmp_path / "a"), "--out", str(tmp_path / "o2")])
+    with pytest.raises(SystemExit, match="larger than a chunk"):
+        ce.main([str(tmp_path / "a"), "--out", str(tmp_path / "o3"), "--max-mb", "0.001"])
+    assert not (tmp_path / "o3").exists() or not list((tmp_path / "o3").glob("k*"))
