@@ -89,6 +89,8 @@ def main(argv=None) -> int:
                         "trained in an earlier session whose checkpoint is gone); a checkpoint in OUT/vae_ckpt "
                         "takes precedence")
     p.add_argument("--export", default=None, help="model pack to write at the end (default OUT/pack)")
+    p.add_argument("--export-every", type=int, default=0,
+                   help="also write that pack every N UNet steps, for a machine that may be taken back mid-run")
     p.add_argument("--workers", type=int, default=max(os.cpu_count() or 2, 2))
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -217,6 +219,8 @@ def main(argv=None) -> int:
         argv_t += ["--init-pack", a.init_pack]
     if a.compute_dtype is not None:
         argv_t += ["--compute-dtype", a.compute_dtype]
+    if a.export_every > 0:
+        argv_t += ["--export-every", str(a.export_every)]
     if a.no_progress:
         argv_t.append("--no-progress")
     rc = train_cli.main(argv_t)

@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "a checkpoint is written as for --max-seconds)")
     p.add_argument("--export", default=None,
                    help="write the final weights (EMA if enabled) as a model pack here (bf16 params)")
+    p.add_argument("--export-every", type=int, default=0,
+                   help="also write the --export pack every N steps (atomically replaced), so that a run cut off "
+                        "with its machine leaves recent weights to fetch (0: only at the end)")
     p.add_argument("--random-init", action="store_true", help="allow --config svd without --init (benchmarks)")
     p.add_argument("--data", required=True, help="folder of episodes (dreamitate episode format)")
     p.add_argument("--split", default="train", help="use episodes whose meta extra.split is this (or unset); 'all' for every episode")
@@ -412,6 +415,16 @@ def main(argv=None) -> int:
     if args.sample_every > 0 and is_main:
         # fixed sample scenes: the conditioning pairs of global batch 0 (the same after a resume)
         sample_cond = np.asarray(loader.make_batch(0).arrays["cond_images"][: max(args.num_samples, 1)])
+
+    def _export(path: str, at_step: int):
+        """The current weights (EMA if enabled) as a bf16 model pack at ``path`` (atomic)."""
+        from dreamitate_jax.video import modelpack as MP
+
+        info = dict(task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
+                    motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, train_steps=int(at_step),
+                    ema=tcfg.ema_decay is not None, target_overlay=_has_target_overlay(episodes))
+        return MP.save_pack(path, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None), info=info)
+
     step = start
     t_last, clips_since = time.time(), 0
     t_start = time.time()
@@ -431,7 +444,9 @@ def main(argv=None) -> int:
             if bar is not None:
                 bar.update(1)
             saving = step % tcfg.checkpoint_every == 0 or step == tcfg.steps
-            if step % tcfg.log_every == 0 or step == tcfg.steps or saving:
+            exporting = (args.export is not None and args.export_every > 0 and step % args.export_every == 0
+                         and step < tcfg.steps and is_main)
+            if step % tcfg.log_every == 0 or step == tcfg.steps or saving or exporting:
                 m = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 _check_finite(m, step, ckpt)
             if step % tcfg.log_every == 0 or step == tcfg.steps:
@@ -445,6 +460,9 @@ def main(argv=None) -> int:
                     writer.flush()
             if saving:
                 ckpt.save(step, state, loader_step=loader.next_step, config=cfg_json)
+            if exporting:  # the weights were checked finite above
+                _export(args.export, step)
+                (bar.write if bar is not None else print)(f"step {step}: exported {args.export}")
             if args.sample_every > 0 and step % args.sample_every == 0 and is_main:
                 key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), step)
                 paths = write_samples(out / "samples", step, T.full_params(state, ema=tcfg.ema_decay is not None),
@@ -480,12 +498,7 @@ def main(argv=None) -> int:
         print(f"{'stopped' if stopped_early else 'done'}: step {step}, checkpoints {saved} in {out / 'checkpoints'}",
               flush=True)
     if args.export is not None and is_main:
-        from dreamitate_jax.video import modelpack as MP
-
-        info = dict(task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
-                    motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, train_steps=int(step),
-                    ema=tcfg.ema_decay is not None, target_overlay=_has_target_overlay(episodes))
-        files = MP.save_pack(args.export, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None), info=info)
+        files = _export(args.export, step)
         print(f"exported model pack {args.export} ({sum(f.stat().st_size for f in files) / 1e6:.1f} MB)", flush=True)
     return 0
 

@@ -237,9 +237,13 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
     # one run: stops after its first step (a deadline long past) with a checkpoint, then exports. In a
     # subprocess (the script form of ``train_cli.main``) with the SIGKILL test's fast-compile XLA
     # flags: the in-process run compiled the train step at full optimisation (~2.5x slower)
-    r = subprocess.run([sys.executable, str(SCRIPT)] + args + ["--deadline", "1", "--export", str(tmp_path / "pack")],
+    # --export-every 1: the pack is also written at step 1 before the stop (what a run cut off with its
+    # machine leaves to fetch); the final export then replaces it
+    r = subprocess.run([sys.executable, str(SCRIPT)] + args + ["--deadline", "1", "--export", str(tmp_path / "pack"),
+                                                               "--export-every", "1"],
                        env=_env(), capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert f"step 1: exported {tmp_path / 'pack'}" in r.stdout, r.stdout
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
     cfg, params, info = MP.load_model(tmp_path / "pack")
     assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 1 and info["task"] == "push_shape"
