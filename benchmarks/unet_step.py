@@ -71,7 +71,8 @@ def parse_args(argv=None):
                          "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
                          "before), xla_short_attn (XLA attention for key sequences < 64, now the default), "
                          "cudnn_short_attn (cuDNN for them, where even), fused_qkv (self-attention's "
-                         "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), "
+                         "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), split_geglu (its "
+                         "projection as two GEMMs), "
                          "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
@@ -234,6 +235,8 @@ def main(argv=None):
                 kw["attention_impl"] = "xla"
             elif part == "pallas_geglu":  # the fused Pallas GEGLU kernel (UNetConfig.geglu="pallas")
                 kw["geglu"] = "pallas"
+            elif part == "split_geglu":  # the GEGLU projection as two GEMMs (UNetConfig.geglu="split")
+                kw["geglu"] = "split"
             elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
                 pass
             elif part in ("erfc_gelu", "xla_short_attn", "cudnn_short_attn", "fused_qkv"):

@@ -115,7 +115,11 @@ class UNetConfig:
       geglu: "xla" (default) -- the feed-forwards' GEGLU as a GEMM then an elementwise kernel;
         "pallas" -- one fused Pallas kernel (``kernels.geglu_matmul``: the (M, 2F) projection never
         reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params. Slower on an H100
-        (117.9 against 109.1 ms for the full step, 2026-12-23): not the default.
+        (117.9 against 109.1 ms for the full step, 2026-12-23): not the default;
+        "split" -- the projection as two GEMMs on the two halves of the same kernel (``h`` and
+        ``gate``), so that no (M, 2F) tensor is sliced and the product ``h * gelu(gate)`` is a
+        plain elementwise consumer of the gate's GEMM, which XLA's Triton GEMM fusion
+        (``--xla_gpu_triton_gemm_any=true``) can take into that GEMM's epilogue. Same params.
     """
 
     in_channels: int = 8
@@ -179,8 +183,8 @@ class UNetConfig:
         if self.temporal_conv not in ("conv", "conv2d", "matmul"):
             raise ValueError(
                 f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d' or 'matmul'")
-        if self.geglu not in ("xla", "pallas"):
-            raise ValueError(f"UNetConfig.geglu: {self.geglu!r}, expected 'xla' or 'pallas'")
+        if self.geglu not in ("xla", "pallas", "split"):
+            raise ValueError(f"UNetConfig.geglu: {self.geglu!r}, expected 'xla', 'pallas' or 'split'")
         if self.attention_impl not in _ATTENTION_IMPLS:
             raise ValueError(f"UNetConfig.attention_impl: {self.attention_impl!r}, expected one of {_ATTENTION_IMPLS}")
         for name in ("dtype", "param_dtype"):
@@ -655,6 +659,12 @@ class GEGLU(nn.Module):
         if self.impl == "pallas":
             w, b = _Kernel(2 * self.features, self.param_dtype, use_bias=True, name="proj")(x.shape[-1])
             return geglu_matmul(x.astype(self.dtype), w, b)
+        if self.impl == "split":
+            w, b = _Kernel(2 * self.features, self.param_dtype, use_bias=True, name="proj")(x.shape[-1])
+            xd, F = x.astype(self.dtype), self.features
+            h = xd @ w[:, :F].astype(self.dtype) + b[:F].astype(self.dtype)
+            gate = xd @ w[:, F:].astype(self.dtype) + b[F:].astype(self.dtype)
+            return (h.astype(jnp.float32) * gelu_exact(gate)).astype(self.dtype)
         h = nn.Dense(2 * self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")(x)
         h, gate = jnp.split(h, 2, axis=-1)
         return (h.astype(jnp.float32) * gelu_exact(gate)).astype(self.dtype)

@@ -32,6 +32,10 @@ for stage in ${STAGES:-track sim train unet}; do
     # ours with the Pallas GEGLU (GB: its blocks, e.g. 128x128x64x8x3) and the other variants vs diffusers eager
     unetp) cmd="env XLA_FLAGS= python3 benchmarks/unet_step.py --skip-compile --variants pallas_geglu ${GB:+pallas_geglu+gb$GB} fused_qkv fast_norm+xla_short_attn pallas_geglu${GB:++gb$GB}+fused_qkv+fast_norm+xla_short_attn --profile $OUT/unet_prof --profile-top 40 --out $OUT/unet_step.jsonl";;
     unetflags) cmd="bash experiments/gpu/unet_flags.sh";;  # ours under XLA flag sets (Triton GEMM fusion, cuBLASLt)
+    # the GEGLU projection as two GEMMs (UNetConfig.geglu="split"), under the default flags (with
+    # diffusers eager: needs WHL=.whl_diff) and under Triton GEMM fusion, which may take
+    # h * gelu(gate) into the gate GEMM's epilogue (~9 ms of GELU passes a step on the H100)
+    unetsplit) cmd="env REF_TORCH=1 FLAGSETS=--xla_gpu_triton_gemm_any=true bash experiments/gpu/unet_flags.sh --variants split_geglu";;
     *) echo "unknown stage $stage"; continue;;
   esac
   echo "== $stage at $(elapsed) s: $cmd" | tee -a "$OUT/bench.log"

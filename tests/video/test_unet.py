@@ -187,12 +187,12 @@ def test_fast_norm_and_temporal_conv_variants_parity(ref, temporal_conv):
 
 
 @pytest.mark.parity
-@pytest.mark.parametrize("geglu", ["xla", "pallas"])
+@pytest.mark.parametrize("geglu", ["xla", "pallas", "split"])
 def test_one_token_context_parity(ref, geglu):
     """SVD's context is one CLIP token (L = 1): every cross-attention output is that token's value,
     and our UNet projects the one row before broadcasting it. Checked against diffusers, shared
-    and per-frame, with both GEGLU implementations (the fused Pallas kernel runs in Pallas'
-    interpreter here)."""
+    and per-frame, with every GEGLU implementation (the fused Pallas kernel runs in Pallas'
+    interpreter here; "split" is the projection as two GEMMs)."""
     model, d, _, _ = ref
     cfg, params = weights.load_unet(d, geglu=geglu)
     rng = np.random.default_rng(7)
