@@ -416,14 +416,18 @@ def main(argv=None) -> int:
         # fixed sample scenes: the conditioning pairs of global batch 0 (the same after a resume)
         sample_cond = np.asarray(loader.make_batch(0).arrays["cond_images"][: max(args.num_samples, 1)])
 
+    # what a pack records besides its step (the same for every export of this run)
+    export_info = None if args.export is None else dict(
+        task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
+        motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, ema=tcfg.ema_decay is not None,
+        target_overlay=_has_target_overlay(episodes))
+
     def _export(path: str, at_step: int):
         """The current weights (EMA if enabled) as a bf16 model pack at ``path`` (atomic)."""
         from dreamitate_jax.video import modelpack as MP
 
-        info = dict(task=tcfg.task, width=width, height=height, fps=spec.fps, fps_id=tcfg.fps_id,
-                    motion_bucket_id=tcfg.motion_bucket_id, num_steps=args.sample_steps, train_steps=int(at_step),
-                    ema=tcfg.ema_decay is not None, target_overlay=_has_target_overlay(episodes))
-        return MP.save_pack(path, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None), info=info)
+        return MP.save_pack(path, pcfg, T.full_params(state, ema=tcfg.ema_decay is not None),
+                            info=dict(export_info, train_steps=int(at_step)))
 
     step = start
     t_last, clips_since = time.time(), 0

@@ -243,7 +243,8 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
                                                                "--export-every", "1"],
                        env=_env(), capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"step 1: exported {tmp_path / 'pack'}" in r.stdout, r.stdout
+    periodic, final = f"step 1: exported {tmp_path / 'pack'}", f"exported model pack {tmp_path / 'pack'}"
+    assert periodic in r.stdout and final in r.stdout and r.stdout.index(periodic) < r.stdout.index(final), r.stdout
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
     cfg, params, info = MP.load_model(tmp_path / "pack")
     assert cfg.vae.scaling_factor == 0.7 and info["train_steps"] == 1 and info["task"] == "push_shape"
