@@ -76,7 +76,7 @@ fi
 # MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
 # carried in a call of their own), linked into DATA as <folder>_ep_*
 for m in ${MORE_DATA:-}; do
-  for d in "$m"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
+  for d in "$m"/*ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
   echo "training episodes with $m: $(ls "$DATA" | wc -l)"
 done
 # TRAIN_S: unset, what is left of JOB_SECONDS but P5_RESERVE s (default 180) for the P5 measure
