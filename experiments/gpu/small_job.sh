@@ -74,8 +74,13 @@ if [ -n "$WARM_PID" ]; then
   cp /tmp/warm_out/train.log "$OUT/warm_train.log" 2>/dev/null
 fi
 # MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
-# carried in a call of their own), linked into DATA as <folder>_ep_*
+# carried in a call of their own), linked into DATA as <folder>_ep_*; each folder is waited for
+# up to MORE_DATA_WAIT s (default 120) in all, so that a warm compile cache (which makes the
+# warm-up end in seconds) does not start training before the data calls have landed
+t=0
 for m in ${MORE_DATA:-}; do
+  while [ ! -d "$m" ] && [ $t -lt "${MORE_DATA_WAIT:-120}" ]; do sleep 2; t=$((t + 2)); done
+  [ -d "$m" ] || echo "MORE_DATA folder $m did not arrive; training without it"
   for d in "$m"/*ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
   echo "training episodes with $m: $(ls "$DATA" | wc -l)"
 done
