@@ -37,6 +37,19 @@ fi
 # programs to the persistent compilation cache and is stopped at its first step; the real run
 # then reads them (the step's program does not depend on the number of clips). Its compile had
 # taken 146-202 s of each job (2026-12-22).
+# JAX_CACHE_TGZ=FILE: a jax_cache.tgz from an earlier job (same card kind, JAX and code), carried
+# in: unpacked before the warm-up, so that the train step's 146-210 s compile becomes a cache read
+CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+if [ -n "${JAX_CACHE_TGZ:-}" ] && [ -f "$JAX_CACHE_TGZ" ]; then
+  mkdir -p "$CACHE_DIR" && tar xzf "$JAX_CACHE_TGZ" -C "$CACHE_DIR" --strip-components=1 \
+    && echo "compilation cache: $(ls "$CACHE_DIR" | wc -l) entries from $JAX_CACHE_TGZ"
+fi
+# the cache as it is now, to $OUT/jax_cache.tgz (written whole, then renamed: a wait call may copy it)
+save_cache() {
+  [ -d "$CACHE_DIR" ] || return 0
+  tar czf "$OUT/jax_cache.tgz.tmp" -C "$(dirname "$CACHE_DIR")" "$(basename "$CACHE_DIR")" \
+    && mv "$OUT/jax_cache.tgz.tmp" "$OUT/jax_cache.tgz" && echo "compilation cache: $(du -h "$OUT/jax_cache.tgz" | cut -f1)"
+}
 WARM_PID=
 # matches the warm-up's timeout and python (timeout runs in a process group of its own)
 WARM_PAT="train_small_push.py --data /tmp/warm_data"
@@ -72,6 +85,8 @@ if [ -n "$WARM_PID" ]; then
   t=0; while kill -0 "$WARM_PID" 2>/dev/null && [ $t -lt "${WARM_WAIT:-150}" ]; do sleep 2; t=$((t + 2)); done
   pkill -KILL -f "$WARM_PAT"; wait "$WARM_PID"; echo "warm-up: $(grep -h "first step" /tmp/warm_out/train.log || echo 'no first step'; tail -2 /tmp/warm_out/job.log)"
   cp /tmp/warm_out/train.log "$OUT/warm_train.log" 2>/dev/null
+  # at once, not only at the job's end: a take-back mid-job then still leaves a fetched cache
+  save_cache
 fi
 # MORE_DATA="DIR ...": further folders of 192x112 training episodes (e.g. data/push_ov_s1_192,
 # carried in a call of their own), linked into DATA as <folder>_ep_*; each folder is waited for
@@ -104,11 +119,7 @@ else
   echo "P7 not run: $left s left"
 fi
 tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log *.txt *.jsonl 2>/dev/null)
-# the persistent compilation cache (the train step took 146-202 s to compile on an H100): a next
-# session on the same card, JAX and code unpacks it into /tmp first (tar xzf jax_cache.tgz -C /tmp)
-if [ -d "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}" ]; then
-  tar czf "$OUT/jax_cache.tgz" -C "$(dirname "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}")" \
-    "$(basename "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}")"
-  echo "compilation cache: $(du -h "$OUT/jax_cache.tgz" | cut -f1)"
-fi
+# the persistent compilation cache again, with what P5 / P7 compiled: a next session on the same
+# card kind, JAX and code carries it in as JAX_CACHE_TGZ
+save_cache
 echo "job done after $(( $(date +%s) - T_JOB )) s"
