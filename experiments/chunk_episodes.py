@@ -13,6 +13,14 @@ all count from ``ep_000000``) do not collide. Only complete episodes (with ``met
 
 prints one line per chunk (folder, episodes, bytes). ``--out`` must not hold ``k*`` folders
 already (each run writes a fresh set).
+
+On the device, the job joins the chunks that have landed into its training folder:
+
+    python experiments/chunk_episodes.py --join /tmp/jobdata/k2 /tmp/jobdata/k3 --out /tmp/jobdata/k1
+
+links every complete episode of each chunk into ``--out`` as ``<chunk>_<episode>`` (symbolic
+links to the episode folders; a rerun skips the links that are there already) and prints the
+training folder's episode count after each chunk.
 """
 
 from __future__ import annotations
@@ -45,6 +53,37 @@ def plan_chunks(items: list[tuple[Path, str, int]], max_bytes: int) -> list[list
     return chunks
 
 
+def complete_episodes(folder: Path) -> list[Path]:
+    """The episode folders of ``folder`` that a collection has finished (they hold ``meta.json``)."""
+    return [e for e in sorted(folder.iterdir()) if (e / "meta.json").is_file()]
+
+
+def join(chunks: list[Path], dst: Path) -> list[tuple[Path, int]]:
+    """Link every complete episode of each chunk into ``dst`` as ``<chunk name>_<episode name>``.
+
+    Whatever an episode is named in its chunk (``ep_*``, ``s2_ep_*``, ...) it is linked: the
+    session-37 job's shell glob took only ``ep_*`` and trained on 900 of 5,400 episodes. A link
+    that exists already and points at the same folder is kept; one that points elsewhere is an
+    error. Returns, per chunk, the number of complete episodes in ``dst`` after it.
+    """
+    if not dst.is_dir():
+        raise SystemExit(f"{dst}: not a folder")
+    counts = []
+    for c in chunks:
+        if not c.is_dir():
+            raise SystemExit(f"{c}: not a folder")
+        for e in complete_episodes(c):
+            link = dst / f"{c.name}_{e.name}"
+            target = e.resolve()
+            if link.is_symlink() or link.exists():
+                if link.resolve() != target:
+                    raise SystemExit(f"{link}: exists and is not a link to {target}")
+                continue
+            link.symlink_to(target, target_is_directory=True)
+        counts.append((c, len(complete_episodes(dst))))
+    return counts
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("src", nargs="+", help="episode folders (each holding ep_* folders)")
@@ -52,7 +91,13 @@ def main(argv=None) -> int:
                    help="one name prefix per source (default: none for the first, s<i>_ for the others)")
     p.add_argument("--out", required=True, help="where the chunk folders k1, k2, ... go")
     p.add_argument("--max-mb", type=float, default=24.9, help="chunk size limit in MB (10^6 bytes)")
+    p.add_argument("--join", action="store_true",
+                   help="the sources are chunks: link their episodes into --out (the training folder)")
     a = p.parse_args(argv)
+    if a.join:
+        for c, n in join([Path(s) for s in a.src], Path(a.out)):
+            print(f"training episodes with {c}: {n}")
+        return 0
     prefixes = a.prefix if a.prefix is not None else [""] + [f"s{i}_" for i in range(1, len(a.src))]
     if len(prefixes) != len(a.src):
         raise SystemExit(f"--prefix: {len(prefixes)} given for {len(a.src)} sources")
@@ -62,9 +107,7 @@ def main(argv=None) -> int:
         d = Path(src)
         if not d.is_dir():
             raise SystemExit(f"{src}: not a folder")
-        for e in sorted(d.iterdir()):
-            if not (e / "meta.json").is_file():
-                continue  # incomplete (a collection still writing it) or not an episode
+        for e in complete_episodes(d):  # not those a collection is still writing
             name = pre + e.name
             if name in seen:
                 raise SystemExit(f"{name}: two sources give this name; pass distinct --prefix values")

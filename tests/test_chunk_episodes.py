@@ -54,3 +54,35 @@ def test_refuses_collisions_stale_chunks_and_oversized_episodes(tmp_path):
     with pytest.raises(SystemExit, match="larger than a chunk"):
         ce.main([str(tmp_path / "a"), "--out", str(tmp_path / "o3"), "--max-mb", "0.001"])
     assert not (tmp_path / "o3").exists() or not list((tmp_path / "o3").glob("k*"))
+
+
+def test_join_links_every_chunked_episode_back_into_one_training_folder(tmp_path, capsys):
+    # the chunks of several collections (names ep_*, s2_ep_*) joined into the first chunk, as the
+    # device job does: every complete episode once, whatever its prefix
+    _episodes(tmp_path / "a", [3000, 5000, 2000, 7000], incomplete=(2,))
+    _episodes(tmp_path / "b", [4000, 4000, 4000])
+    ce.main([str(tmp_path / "a"), str(tmp_path / "b"), "--prefix", "", "s2_",
+             "--out", str(tmp_path / "out"), "--max-mb", str(12000 / 1e6)])
+    capsys.readouterr()
+    chunks = sorted((tmp_path / "out").glob("k*"), key=lambda c: int(c.name[1:]))
+    assert len(chunks) >= 3
+    train, rest = chunks[0], chunks[1:]
+    assert ce.main(["--join", *map(str, rest), "--out", str(train)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == len(rest) and lines[-1].endswith(": 6")
+    # the training folder reaches the same episode files as the sources (6 complete: 3 of a, 3 of b)
+    srcs = {(e / "cam1.mp4").stat().st_ino for root in ("a", "b") for e in ce.complete_episodes(tmp_path / root)}
+    joined = {(e / "cam1.mp4").stat().st_ino for e in ce.complete_episodes(train)}
+    assert joined == srcs and len(ce.complete_episodes(train)) == len(srcs) == 6
+    # a second join (a retried call) adds nothing and does not fail
+    assert ce.main(["--join", *map(str, rest), "--out", str(train)]) == 0
+    assert len(ce.complete_episodes(train)) == 6
+    # a name that exists and is not that chunk's episode is refused
+    other = tmp_path / "other" / "ep_000000"
+    other.mkdir(parents=True)
+    (other / "meta.json").write_text("{}")
+    clash = train / f"{rest[0].name}_{ce.complete_episodes(rest[0])[0].name}"
+    clash.unlink()
+    clash.symlink_to(other, target_is_directory=True)
+    with pytest.raises(SystemExit, match="is not a link to"):
+        ce.join(rest, train)

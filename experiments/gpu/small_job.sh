@@ -96,8 +96,7 @@ t=0
 for m in ${MORE_DATA:-}; do
   while [ ! -d "$m" ] && [ $t -lt "${MORE_DATA_WAIT:-120}" ]; do sleep 2; t=$((t + 2)); done
   [ -d "$m" ] || echo "MORE_DATA folder $m did not arrive; training without it"
-  for d in "$m"/*ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$(cd "$d" && pwd)" "$DATA/$(basename "$m")_$(basename "$d")"; done
-  echo "training episodes with $m: $(ls "$DATA" | wc -l)"
+  [ -d "$m" ] && python3 experiments/chunk_episodes.py --join "$m" --out "$DATA"
 done
 # TRAIN_S: unset, what is left of JOB_SECONDS but P5_RESERVE s (default 180) for the P5 measure
 TRAIN_S=${TRAIN_S:-$(( DEADLINE - $(date +%s) - ${P5_RESERVE:-180} ))}
