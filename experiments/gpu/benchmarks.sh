@@ -18,6 +18,8 @@ for stage in ${STAGES:-track sim train unet}; do
     simsweep) cmd="python3 benchmarks/sim_throughput.py --tasks push_shape sweeping rotation scooping --batch 1024 4096 16384 --steps 200";;
     ik) cmd="python3 benchmarks/ik_trajectory.py --batch 4096";;  # trajectory IK: compile, one, vmapped over trials
     train) cmd="python3 benchmarks/train_step.py --trainable attention all --json $OUT/train_step.jsonl";;
+    # the small model's train step compiled part by part as the training job runs it (about 4 x 100-200 s); TMO_trcompile=560
+    trcompile) cmd="python3 benchmarks/train_compile.py --batch 32 --compute-dtype bfloat16 --json $OUT/train_compile.jsonl";;
     # the whole UNet trained, both frameworks (JAX's compile alone is over 200 s); give it TMO_trainall=560
     trainall) cmd="python3 benchmarks/train_step.py --trainable all --frameworks jax torch+diffusers --worker-timeout 420 --json $OUT/train_step.jsonl";;
     gen) cmd="python3 benchmarks/generate.py --torch --out $OUT/generate.jsonl";;  # whole generation, ours vs diffusers' pipeline
