@@ -9,7 +9,7 @@ one after the other while the machine is warm: chunk ``k1`` with the call that s
 all count from ``ep_000000``) do not collide. Only complete episodes (with ``meta.json``) go in.
 
     python experiments/chunk_episodes.py data/push_ov_192 data/push_s2_192 --prefix "" s2_ \\
-        --out data --max-mb 24.9
+        --out data --max-mb 24.0
 
 prints one line per chunk (folder, episodes, bytes). ``--out`` must not hold ``k*`` folders
 already (each run writes a fresh set).
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     p.add_argument("--prefix", nargs="*", default=None,
                    help="one name prefix per source (default: none for the first, s<i>_ for the others)")
     p.add_argument("--out", required=True, help="where the chunk folders k1, k2, ... go")
-    p.add_argument("--max-mb", type=float, default=24.9, help="chunk size limit in MB (10^6 bytes)")
+    p.add_argument("--max-mb", type=float, default=24.0, help="chunk size limit in MB (10^6 bytes); with the ~42-MB tree, a call carries ~25 MB more")
     p.add_argument("--join", action="store_true",
                    help="the sources are chunks: link their episodes into --out (the training folder)")
     a = p.parse_args(argv)
