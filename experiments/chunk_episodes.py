@@ -6,7 +6,9 @@ one after the other while the machine is warm: chunk ``k1`` with the call that s
 ``k2``, ``k3``, ... each with a short call of its own, which copies it into ``/tmp`` for the job's
 ``MORE_DATA``. The chunks hold hard links (no copy); an episode's name in a chunk is the
 ``--prefix`` of its source folder plus its own name, so episodes of several collections (which
-all count from ``ep_000000``) do not collide. Only complete episodes (with ``meta.json``) go in.
+all count from ``ep_000000``) do not collide. Only complete episodes go in, as the training
+loader counts them (:func:`dreamitate_jax.data.episode.list_episodes`: no interrupted
+``*.tmp-*`` writes, no folder missing a video or the rig).
 
     python experiments/chunk_episodes.py data/push_ov_192 data/push_s2_192 --prefix "" s2_ \\
         --out data --max-mb 24.0
@@ -29,6 +31,10 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dreamitate_jax.data.episode import list_episodes  # noqa: E402
 
 DIR_OVERHEAD = 4096  # what a folder entry costs in a transfer's accounting, roughly
 
@@ -54,8 +60,8 @@ def plan_chunks(items: list[tuple[Path, str, int]], max_bytes: int) -> list[list
 
 
 def complete_episodes(folder: Path) -> list[Path]:
-    """The episode folders of ``folder`` that a collection has finished (they hold ``meta.json``)."""
-    return [e for e in sorted(folder.iterdir()) if (e / "meta.json").is_file()]
+    """The finished episode folders of ``folder``, sorted (the loader's listing, unvalidated)."""
+    return list_episodes(folder, validate=False).complete
 
 
 def join(chunks: list[Path], dst: Path) -> list[tuple[Path, int]]:

@@ -4,37 +4,46 @@ from pathlib import Path
 
 import pytest
 
+from dreamitate_jax.data import episode as ep
+
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("chunk_episodes", ROOT / "experiments" / "chunk_episodes.py")
 ce = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(ce)
 
 
-def _episodes(root: Path, sizes, incomplete=()):
+def _episodes(root: Path, sizes, incomplete=(), interrupted=()):
+    """Episode folders with the loader's required files; ``incomplete`` ones lack cam2.mp4 and
+    ``interrupted`` ones carry every file but the ``*.tmp-*`` name of a write not yet renamed."""
     for i, n in enumerate(sizes):
-        d = root / f"ep_{i:06d}"
+        d = root / (f"ep_{i:06d}" + (f"{ep.TMP_MARK}abc" if i in interrupted else ""))
         d.mkdir(parents=True)
         (d / "cam1.mp4").write_bytes(b"x" * n)
+        (d / "rig.json").write_text("{}")
+        (d / "meta.json").write_text("{}")
         if i not in incomplete:
-            (d / "meta.json").write_text("{}")
+            (d / "cam2.mp4").write_bytes(b"y")
 
 
 def test_chunks_respect_limit_and_hold_every_complete_episode(tmp_path, capsys):
     _episodes(tmp_path / "a", [3000, 5000, 2000, 7000], incomplete=(2,))
-    _episodes(tmp_path / "b", [4000, 4000])
+    _episodes(tmp_path / "b", [4000, 4000, 1000], interrupted=(2,))
     limit = 13000  # bytes; each episode also costs DIR_OVERHEAD
     rc = ce.main([str(tmp_path / "a"), str(tmp_path / "b"), "--prefix", "", "s2_",
                   "--out", str(tmp_path / "out"), "--max-mb", str(limit / 1e6)])
     assert rc == 0
     chunks = sorted((tmp_path / "out").glob("k*"))
     names = sorted(e.name for c in chunks for e in c.iterdir())
-    # ep_000002 of "a" has no meta.json: left out; "b" episodes carry the prefix
+    # ep_000002 of "a" lacks a video and b's third is an interrupted write: both left out; "b"
+    # episodes carry the prefix
     assert names == ["ep_000000", "ep_000001", "ep_000003", "s2_ep_000000", "s2_ep_000001"]
     for c in chunks:
         total = sum(ce.episode_bytes(e) + ce.DIR_OVERHEAD for e in c.iterdir())
         assert total <= limit
     # the folders follow the greedy plan of the same sizes, in order
-    plan = ce.plan_chunks([(Path("x"), "x", n) for n in (3000, 5000, 7000, 4000, 4000)], limit)
+    sizes = [ce.episode_bytes(e) for r in ("a", "b") for e in ce.complete_episodes(tmp_path / r)]
+    assert [n // 1000 for n in sizes] == [3, 5, 7, 4, 4]
+    plan = ce.plan_chunks([(Path("x"), "x", n) for n in sizes], limit)
     assert [len(c) for c in plan] == [len(list(c.iterdir())) for c in chunks]
     # hard links: same inode as the source
     src = tmp_path / "a" / "ep_000000" / "cam1.mp4"
@@ -80,7 +89,8 @@ def test_join_links_every_chunked_episode_back_into_one_training_folder(tmp_path
     # a name that exists and is not that chunk's episode is refused
     other = tmp_path / "other" / "ep_000000"
     other.mkdir(parents=True)
-    (other / "meta.json").write_text("{}")
+    for f in ep.REQUIRED_FILES:
+        (other / f).write_text("{}")
     clash = train / f"{rest[0].name}_{ce.complete_episodes(rest[0])[0].name}"
     clash.unlink()
     clash.symlink_to(other, target_is_directory=True)
