@@ -61,24 +61,13 @@ def main(argv=None) -> int:
 
     from dreamitate_jax.video import pipeline as P
     from dreamitate_jax.video import train as T
-    from dreamitate_jax.video.train_cli import model_config
+    from _small_step import small_step_setup
 
     dtype = a.compute_dtype
     if dtype == "auto":
         dtype = "bfloat16" if jax.default_backend() == "gpu" else None
-    pcfg = model_config(a.config, a.width, a.height)
-    tcfg = T.TrainConfig.paper("push_shape", width=a.width, height=a.height, batch_size=a.batch, trainable="all",
-                               train_embedder=True, remat="none", compute_dtype=dtype, lr=2e-4, ema_decay=0.999)
-    rng = np.random.default_rng(0)
+    pcfg, tcfg, loader_batch = small_step_setup(a.config, a.width, a.height, a.batch, dtype)
     b, w, h = a.batch, a.width, a.height
-    loader_batch = {
-        "frames": rng.integers(0, 256, (b, 25, h, w, 3), dtype=np.uint8),
-        "cond_images": rng.integers(0, 256, (b, 2, h, w, 3), dtype=np.uint8),
-        "view": np.array([[0] * 13 + [1] * 12] * b, np.int32),
-        "fps_id": np.full(b, 5, np.int32),
-        "motion_bucket_id": np.full(b, 200, np.int32),
-        "clip_index": np.arange(b, dtype=np.int32),
-    }
     state = T.init_train_state(P.init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
     step = T.make_train_step(pcfg, tcfg)

@@ -45,28 +45,15 @@ def main(argv=None) -> int:
 
     import jax
     import jax.numpy as jnp
-    import numpy as np
     import optax
     from jax.flatten_util import ravel_pytree
 
     from dreamitate_jax.video import pipeline as P
     from dreamitate_jax.video import train as T
-    from dreamitate_jax.video.train_cli import model_config
+    from _small_step import small_step_setup
 
     b, w, h = a.batch, a.width, a.height
-    pcfg = model_config(a.config, w, h)
-    tcfg = T.TrainConfig.paper("push_shape", width=w, height=h, batch_size=b, trainable="all",
-                               train_embedder=True, remat="none", compute_dtype=a.compute_dtype,
-                               lr=2e-4, ema_decay=0.999)
-    rng = np.random.default_rng(0)
-    loader_batch = {
-        "frames": rng.integers(0, 256, (b, 25, h, w, 3), dtype=np.uint8),
-        "cond_images": rng.integers(0, 256, (b, 2, h, w, 3), dtype=np.uint8),
-        "view": np.array([[0] * 13 + [1] * 12] * b, np.int32),
-        "fps_id": np.full(b, 5, np.int32),
-        "motion_bucket_id": np.full(b, 200, np.int32),
-        "clip_index": np.arange(b, dtype=np.int32),
-    }
+    pcfg, tcfg, loader_batch = small_step_setup(a.config, w, h, b, a.compute_dtype)
     state = T.init_train_state(P.init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1))
     batch = T.LatentCache(pcfg, tcfg).batch(state.frozen["vae"], loader_batch)  # the job's cached-latent batch
     key = jax.random.PRNGKey(2)
