@@ -95,8 +95,8 @@ fi
 t=0
 for m in ${MORE_DATA:-}; do
   while [ ! -d "$m" ] && [ $t -lt "${MORE_DATA_WAIT:-120}" ]; do sleep 2; t=$((t + 2)); done
-  [ -d "$m" ] || echo "MORE_DATA folder $m did not arrive; training without it"
-  [ -d "$m" ] && python3 experiments/chunk_episodes.py --join "$m" --out "$DATA"
+  if [ -d "$m" ]; then python3 experiments/chunk_episodes.py --join "$m" --out "$DATA"
+  else echo "MORE_DATA folder $m did not arrive; training without it"; fi
 done
 # TRAIN_S: unset, what is left of JOB_SECONDS but P5_RESERVE s (default 180) for the P5 measure
 TRAIN_S=${TRAIN_S:-$(( DEADLINE - $(date +%s) - ${P5_RESERVE:-180} ))}
