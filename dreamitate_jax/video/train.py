@@ -648,6 +648,16 @@ class LatentCache:
                     break  # full: the rest would be encoded for nothing
         return all(c in self._store for c in range(loader.n_clips))
 
+    def placeholder_batch(self, vae_params, arrays: Mapping[str, Any], frame_hw: tuple[int, int]) -> dict:
+        """What :meth:`batch` returns for the loader batch ``arrays`` (no frames needed), with
+        zero latents of the shapes and dtypes the encoder gives ``frame_hw`` = (H, W) frames:
+        a batch to compile the train step with before the cache is filled."""
+        b, t = np.asarray(arrays["view"]).shape[:2]
+        m, lv = jax.eval_shape(self._encode, vae_params, jax.ShapeDtypeStruct((b, t) + tuple(frame_hw) + (3,), jnp.uint8))
+        out = {k: arrays[k] for k in _COND_KEYS}
+        out["latent_mean"], out["latent_logvar"] = np.zeros(m.shape, np.float32), np.zeros(lv.shape, np.float32)
+        return out
+
     def batch(self, vae_params, arrays: Mapping[str, Any]) -> dict:
         """The train step's batch: ``arrays``' model entries with the frames' cached latents."""
         mean, logvar = self.latents(vae_params, arrays)

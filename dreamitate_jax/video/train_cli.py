@@ -17,7 +17,10 @@ The frozen VAE encodes every clip's frames once, before the first step; their la
 kept in host memory (``--latent-cache-gb``, :class:`..train.LatentCache`) and the steps skip
 the encoder. When they all fit, the batches carry no frames at all: the loader packs each clip
 once and keeps only its conditioning images, so no step decodes a video. This is exact: the
-clips are not augmented, and a resumed run encodes them again to the same values.
+clips are not augmented, and a resumed run encodes them again to the same values. While
+they are encoded, the train step compiles on a thread beside them into the persistent
+compilation cache (when one is on), so the first step reads it instead of compiling after the
+fill (``--no-compile-ahead``: one after the other).
 
 Examples::
 
@@ -99,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "of host memory, so later steps skip the VAE encoder (0: off; one process only)")
     p.add_argument("--compilation-cache", default=None, help="JAX persistent compilation cache folder")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--no-compile-ahead", action="store_true",
+                   help="do not compile the train step beside the latent cache's fill (it needs the persistent "
+                        "compilation cache, which carries the program over to the first step)")
     p.add_argument("--sync-checkpoints", action="store_true", help="write checkpoints synchronously")
     p.add_argument("--debug-step-sleep", type=float, default=0.0, help=argparse.SUPPRESS)
     return p
@@ -253,6 +259,29 @@ def _check_finite(metrics: dict, step: int, ckpt) -> None:
             "same --out to resume from it, e.g. with a lower --lr)")
 
 
+def _compile_ahead(step_fn, state, batch, key):
+    """Compile ``step_fn`` for these arguments on a thread of its own (started; ``join()`` it):
+    nothing runs and nothing is donated, the program only goes to the persistent compilation
+    cache, from which the first real step loads it. XLA compiles without the GIL, so the
+    caller's work (the latent cache's fill: decoding on threads, encoding on the device) goes on
+    meanwhile. ``.result`` says how long it took, or what failed (the first step then compiles
+    as usual)."""
+    import threading
+
+    def run():
+        t0 = time.time()
+        try:
+            step_fn.lower(state, batch, key).compile()
+            th.result = f"{time.time() - t0:.1f} s"
+        except Exception as e:  # noqa: BLE001 -- a failed ahead compile costs only its time
+            th.result = f"failed after {time.time() - t0:.1f} s ({type(e).__name__}: {e}); the first step compiles it"
+
+    th = threading.Thread(target=run, name="compile-ahead", daemon=True)
+    th.result = "not finished"
+    th.start()
+    return th
+
+
 def main(argv=None) -> int:
     t_proc = time.time()
     args = build_parser().parse_args(argv)
@@ -399,6 +428,10 @@ def main(argv=None) -> int:
         # no frames and no step packs a clip again (the loader keeps the clips' small parts)
         t_fill = time.time()
         lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
+        ahead = None
+        if not args.no_compile_ahead and jax.config.jax_compilation_cache_dir:
+            mb0 = lcache.placeholder_batch(state.frozen["vae"], loader.make_batch(loader_step).arrays, (height, width))
+            ahead = _compile_ahead(step_fn, state, S.shard_batch(mb0, mesh), T.step_key(state))
         if not lcache.fill(state.frozen["vae"], loader):
             loader.use_frames()
         if is_main:
@@ -406,6 +439,11 @@ def main(argv=None) -> int:
             print(f"latent cache: {st['clips']} of {loader.n_clips} clips encoded in {time.time() - t_fill:.1f} s "
                   f"({st['mbytes']:.0f} MB)" + ("; the rest are encoded when drawn" if loader.frames else
                                                 "; batches carry no frames"), flush=True)
+        if ahead is not None:
+            ahead.join()
+            if is_main:
+                print(f"train step compiled beside the fill: {ahead.result} "
+                      f"({time.time() - t_fill:.1f} s after the fill began)", flush=True)
     bar = None
     if is_main and not args.no_progress:
         from tqdm import tqdm

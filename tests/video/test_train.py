@@ -323,3 +323,31 @@ def test_latent_cache_fill_serves_batches_without_frames():
     small = T.LatentCache(pcfg, tcfg, max_bytes=2.5 * one)
     assert not small.fill(vae, loader)
     assert small.stats()["clips"] == 2 and small.stats()["misses"] == 4  # stopped after the second chunk
+
+
+def test_placeholder_batch_lowers_the_step_the_cached_batches_run():
+    """The batch train-video compiles the step with beside the latent cache's fill
+    (``LatentCache.placeholder_batch``, no frames, zero latents) has the keys, shapes and dtypes
+    of the cache's real batches, and lowers the train step to the same program: so the compile
+    ahead is the one the first step then finds in the persistent cache."""
+    pcfg = _script().model_config("tiny", 8, 8)
+    tcfg = T.TrainConfig(width=8, height=8, batch_size=2, trainable="attention")
+    from dreamitate_jax.video.pipeline import init_pipeline_params
+
+    state = T.init_train_state(init_pipeline_params(pcfg, jax.random.PRNGKey(0)), tcfg, jax.random.PRNGKey(1))
+    clips = np.random.default_rng(2).integers(0, 256, (2, 25, 8, 8, 3), dtype=np.uint8)
+    arrays = {"frames": clips, "cond_images": clips[:, [0, 13]], "clip_index": np.asarray([1, 0], np.int32),
+              "view": np.tile((np.arange(25) >= 13).astype(np.int32), (2, 1)),
+              "fps_id": np.full(2, 5, np.int32), "motion_bucket_id": np.full(2, 200, np.int32)}
+    cache = T.LatentCache(pcfg, tcfg)
+    real = cache.batch(state.frozen["vae"], arrays)
+    frameless = {k: v for k, v in arrays.items() if k != "frames"}
+    ph = cache.placeholder_batch(state.frozen["vae"], frameless, (8, 8))
+    assert cache.stats()["misses"] == 2  # the placeholder encoded nothing
+    assert sorted(ph) == sorted(real)
+    for k in real:
+        assert ph[k].shape == real[k].shape and ph[k].dtype == real[k].dtype, k
+    assert not ph["latent_mean"].any() and not ph["latent_logvar"].any()
+    step = T.make_train_step(pcfg, tcfg)
+    key = T.step_key(state)
+    assert step.lower(state, ph, key).as_text() == step.lower(state, real, key).as_text()
