@@ -429,7 +429,7 @@ def main(argv=None) -> int:
         t_fill = time.time()
         lcache = T.LatentCache(pcfg, tcfg, max_bytes=args.latent_cache_gb * 1e9)
         ahead = None
-        if not args.no_compile_ahead and jax.config.jax_compilation_cache_dir:
+        if not args.no_compile_ahead and getattr(jax.config, "jax_compilation_cache_dir", None):
             mb0 = lcache.placeholder_batch(state.frozen["vae"], loader.make_batch(loader_step).arrays, (height, width))
             ahead = _compile_ahead(step_fn, state, S.shard_batch(mb0, mesh), T.step_key(state))
         if not lcache.fill(state.frozen["vae"], loader):

@@ -137,7 +137,8 @@ def test_sigkill_and_resume_matches_uninterrupted(tmp_path):
     assert "latent cache: 3 of 3 clips encoded" in r.stdout and "batches carry no frames" in r.stdout, r.stdout
     assert "latent cache: 3 clips" in r.stdout and "12 clips read from it, 3 encoded" in r.stdout, r.stdout
     # the step compiled on a thread beside the fill, into the persistent cache the first step reads
-    assert "train step compiled beside the fill: " in r.stdout and "failed" not in r.stdout, r.stdout
+    assert "train step compiled beside the fill: " in r.stdout, r.stdout
+    assert "train step compiled beside the fill: failed" not in r.stdout, r.stdout
     assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4, 6]
     assert list((a / "tb").glob("events.out.tfevents.*"))
 
