@@ -101,6 +101,11 @@ done
 # TRAIN_S: unset, what is left of JOB_SECONDS but P5_RESERVE s (default 180) for the P5 measure
 TRAIN_S=${TRAIN_S:-$(( DEADLINE - $(date +%s) - ${P5_RESERVE:-180} ))}
 echo "training for $TRAIN_S s from $(( $(date +%s) - T_JOB )) s"
+# the cache once the first step has run (its compiled programs are in it), not only at the job's
+# end: a take-back mid-training still leaves a cache a wait call can fetch for the next job
+rm -f "$OUT/train.log"
+( t=0; until grep -q "first step" "$OUT/train.log" 2>/dev/null || [ $t -ge "$TRAIN_S" ]; do sleep 5; t=$((t + 5)); done
+  grep -q "first step" "$OUT/train.log" 2>/dev/null && save_cache ) &
 RUN=$RUN DATA=$DATA TOTAL=$TRAIN_S NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
   bash experiments/gpu/train_small.sh
