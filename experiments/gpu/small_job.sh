@@ -106,9 +106,14 @@ echo "training for $TRAIN_S s from $(( $(date +%s) - T_JOB )) s"
 rm -f "$OUT/train.log"
 ( t=0; until grep -q "first step" "$OUT/train.log" 2>/dev/null || [ $t -ge "$TRAIN_S" ]; do sleep 5; t=$((t + 5)); done
   grep -q "first step" "$OUT/train.log" 2>/dev/null && save_cache ) &
+CACHE_WATCH=$!
 RUN=$RUN DATA=$DATA TOTAL=$TRAIN_S NO_VAE_CKPT=1 \
   EXTRA="--vae-pack assets/checkpoints/push_shape_small_vae --compute-dtype ${DTYPE:-bfloat16} $EXTRA" \
   bash experiments/gpu/train_small.sh
+# done with the watcher before the job's last save_cache (they share its temporary file): after a
+# first step it is saving (or about to), so it is waited for; before one it is only sleeping
+grep -q "first step" "$OUT/train.log" 2>/dev/null || kill "$CACHE_WATCH" 2>/dev/null
+wait "$CACHE_WATCH" 2>/dev/null
 [ -f "$RUN/pack/pipeline.json" ] || { echo "no pack exported"; exit 1; }
 left=$(( DEADLINE - $(date +%s) ))
 echo "training done; $left s of the job left"
