@@ -82,6 +82,9 @@ def main(argv=None) -> int:
     p.add_argument("--compute-dtype", default=None,
                    help="UNet compute dtype of the UNet stage, e.g. bfloat16 (params and Adam stay fp32; default fp32)")
     p.add_argument("--init-pack", default=None, help="start the UNet stage from this pack's weights")
+    p.add_argument("--p-mean", type=float, default=None,
+                   help="UNet training noise levels, ln sigma ~ N(p_mean, p_std^2) (train-video's; default 1.0)")
+    p.add_argument("--p-std", type=float, default=None, help="see --p-mean (default 1.6)")
     p.add_argument("--vae-pack", default=None, help="a trained VAE pack to freeze (skips the VAE stage; e.g. one "
                                                    "brought back from an earlier GPU call)")
     p.add_argument("--vae-init", default=None,
@@ -219,6 +222,9 @@ def main(argv=None) -> int:
         argv_t += ["--init-pack", a.init_pack]
     if a.compute_dtype is not None:
         argv_t += ["--compute-dtype", a.compute_dtype]
+    for flag, v in (("--p-mean", a.p_mean), ("--p-std", a.p_std)):
+        if v is not None:
+            argv_t += [flag, str(v)]
     if a.export_every > 0:
         argv_t += ["--export-every", str(a.export_every)]
     if a.no_progress:

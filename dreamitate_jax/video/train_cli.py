@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=0.0)
     p.add_argument("--grad-clip", type=float, default=1.0, help="global-norm clip; <= 0 disables")
     p.add_argument("--ema-decay", type=float, default=None)
+    p.add_argument("--p-mean", type=float, default=None,
+                   help="training noise levels ln sigma ~ N(p_mean, p_std^2) (default: the paper's SVD setting, 1.0)")
+    p.add_argument("--p-std", type=float, default=None, help="see --p-mean (default 1.6)")
     p.add_argument("--remat", default=None, help="none | blocks | a jax.checkpoint_policies name (default: blocks for svd)")
     p.add_argument("--compute-dtype", default=None, help="UNet compute dtype, e.g. bfloat16 (default: bfloat16 on GPU for svd)")
     p.add_argument("--width", type=int, default=None)
@@ -282,6 +286,21 @@ def _compile_ahead(step_fn, state, batch, key):
     return th
 
 
+def edm_config_from_args(args):
+    """``--p-mean`` / ``--p-std`` -> the training's :class:`~dreamitate_jax.video.edm.EDMConfig`
+    (the other fields at their defaults), or None when neither is given."""
+    if args.p_mean is None and args.p_std is None:
+        return None
+    from dreamitate_jax.video import edm as E
+
+    base = E.EDMConfig()
+    p_mean = base.p_mean if args.p_mean is None else float(args.p_mean)
+    p_std = base.p_std if args.p_std is None else float(args.p_std)
+    if not (math.isfinite(p_mean) and math.isfinite(p_std) and p_std > 0):
+        raise ValueError(f"--p-mean / --p-std: need finite values and p_std > 0, got {p_mean}, {p_std}")
+    return dataclasses.replace(base, p_mean=p_mean, p_std=p_std)
+
+
 def main(argv=None) -> int:
     t_proc = time.time()
     args = build_parser().parse_args(argv)
@@ -329,6 +348,9 @@ def main(argv=None) -> int:
     for k in ("steps", "batch_size", "lr"):
         if getattr(args, k) is not None:
             overrides[k] = getattr(args, k)
+    edm_cfg = edm_config_from_args(args)
+    if edm_cfg is not None:
+        overrides["edm"] = edm_cfg
     tcfg = T.TrainConfig.paper(args.task, **overrides)
 
     # model (+ params unless a checkpoint will replace them)

@@ -351,3 +351,25 @@ def test_placeholder_batch_lowers_the_step_the_cached_batches_run():
     step = T.make_train_step(pcfg, tcfg)
     key = T.step_key(state)
     assert step.lower(state, ph, key).as_text() == step.lower(state, real, key).as_text()
+
+
+def test_noise_level_flags_reach_the_train_config_and_its_json():
+    """``train-video --p-mean/--p-std``: the EDM config of the run (other fields unchanged), kept
+    through the config JSON a resume compares; bad values are refused before any work."""
+    import dataclasses
+
+    from dreamitate_jax.video import edm, train_cli
+
+    parse = lambda *a: train_cli.build_parser().parse_args(["--task", "push_shape", "--data", "d", "--out", "o", *a])
+    assert train_cli.edm_config_from_args(parse()) is None
+    e = train_cli.edm_config_from_args(parse("--p-mean", "-1.2"))
+    assert e == dataclasses.replace(edm.EDMConfig(), p_mean=-1.2, p_std=1.6)
+    assert train_cli.edm_config_from_args(parse("--p-std", "1.2")).p_std == 1.2
+    tcfg = T.TrainConfig.paper("push_shape", edm=e)
+    assert T.TrainConfig.from_json(tcfg.to_json()).edm == e
+    for bad in (("--p-std", "0"), ("--p-mean", "nan")):
+        with pytest.raises(ValueError, match="p_std > 0"):
+            train_cli.edm_config_from_args(parse(*bad))
+    # the sampled noise levels follow the configuration: ln sigma has mean p_mean, sd p_std
+    ls = np.log(np.asarray(edm.sample_sigmas(jax.random.PRNGKey(0), (20000,), e.p_mean, e.p_std)))
+    assert abs(ls.mean() + 1.2) < 0.05 and abs(ls.std() - 1.6) < 0.05
