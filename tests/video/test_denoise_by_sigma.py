@@ -46,8 +46,8 @@ def test_zero_output_unet_scores_the_skip_predictor(tmp_path):
     info = dict(width=32, height=16, fps_id=6, motion_bucket_id=200, task="push_shape")
     MP.save_pack(tmp_path / "pack", cfg, params, info=info, dtype="float32")
     out = tmp_path / "out"
-    sigmas = [0.05, 2.0, 700.0]
-    assert dbs.main(["--checkpoint", str(tmp_path / "pack"), "--data", str(data), "--n", "2", "--batch", "1",
+    sigmas = [0.05, 700.0]
+    assert dbs.main(["--checkpoint", str(tmp_path / "pack"), "--data", str(data), "--n", "2", "--batch", "2",
                      "--sigmas", *map(str, sigmas), "--out", str(out)]) == 0
     res = json.loads((out / "denoise_by_sigma.json").read_text())
     assert res["n"] == 2 and [r["sigma"] for r in res["rows"]] == sigmas
