@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     import jax
 
     from dreamitate_jax.camera import atomic_write_text
+    from dreamitate_jax.data import episode as ep
     from dreamitate_jax.data.clips import task_spec
     from dreamitate_jax.data.loader import ClipLoader
     from dreamitate_jax.video import modelpack as MP
@@ -120,8 +121,15 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = task_spec("push_shape")
-    episodes, _ = train_cli._select_episodes(a.data, "train")
-    print(f"{len(episodes)} training episodes in {a.data}; device {jax.devices()[0].device_kind}", flush=True)
+    if a.stage == "unet":
+        # train-video lists and checks the episodes itself; checking them here as well cost
+        # ~40 s for 5,400 episodes on a 2-core CPU (session 41)
+        n = len(ep.list_episodes(a.data, validate=False).complete)
+        print(f"{n} episode folders in {a.data} (train-video checks them); device {jax.devices()[0].device_kind}",
+              flush=True)
+    else:
+        episodes, _ = train_cli._select_episodes(a.data, "train")
+        print(f"{len(episodes)} training episodes in {a.data}; device {jax.devices()[0].device_kind}", flush=True)
     cache = a.cache_dir or str(out / "clip_cache")
 
     vae_dir = out / "vae" if a.vae_pack is None else Path(a.vae_pack)

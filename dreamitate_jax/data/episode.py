@@ -632,6 +632,9 @@ def resize_episode(src: str | os.PathLike, dst: str | os.PathLike, width: int, h
 class EpisodeListing(NamedTuple):
     complete: list[Path]  # sorted episode folders that passed the check
     incomplete: list[tuple[Path, str]]  # (folder, reason): partial writes, broken episodes
+    # the validated headers of ``complete``, in the same order (empty when listed without
+    # validation): pass them on (ClipLoader takes them) instead of opening every episode again
+    infos: tuple = ()
 
 
 def list_episodes(root: str | os.PathLike, validate: bool = True) -> EpisodeListing:
@@ -640,14 +643,15 @@ def list_episodes(root: str | os.PathLike, validate: bool = True) -> EpisodeList
     ``*.tmp-*`` folders (interrupted writes) and folders missing a required file are reported
     as incomplete. With ``validate`` (default) each remaining folder also goes through
     :func:`open_episode` (headers, rig, meta, poses; no frame decoding) and a failing one is
-    reported with its error message instead of listed. Hidden entries and plain files are
-    ignored.
+    reported with its error message instead of listed; the headers of the listed ones are
+    kept in ``infos``. Hidden entries and plain files are ignored.
     """
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"{root}: episode root folder does not exist")
     complete: list[Path] = []
     incomplete: list[tuple[Path, str]] = []
+    infos: list[EpisodeInfo] = []
     for p in sorted(root.iterdir()):
         if not p.is_dir() or p.name.startswith("."):
             continue
@@ -660,12 +664,12 @@ def list_episodes(root: str | os.PathLike, validate: bool = True) -> EpisodeList
             continue
         if validate:
             try:
-                open_episode(p)
+                infos.append(open_episode(p))
             except ValueError as e:
                 incomplete.append((p, str(e)))
                 continue
         complete.append(p)
-    return EpisodeListing(complete, incomplete)
+    return EpisodeListing(complete, incomplete, tuple(infos))
 
 
 def remove_stale_tmp(root: str | os.PathLike) -> list[Path]:

@@ -144,6 +144,8 @@ class ClipLoader:
     Args:
       episodes: episode folders (e.g. ``list_episodes(root).complete``); each is validated
         (headers, rig, meta, poses) once here, so a broken episode fails at construction.
+        An :class:`~dreamitate_jax.data.episode.EpisodeInfo` (``list_episodes(root).infos``)
+        counts as validated already and is not opened again.
       width, height: the model resolution (768x448 for the paper config).
       batch_size: the *global* batch size.
       seed: shuffling seed.
@@ -206,7 +208,7 @@ class ClipLoader:
             )
         infos = []
         for p in episodes:
-            info = ep.open_episode(p)
+            info = p if isinstance(p, ep.EpisodeInfo) else ep.open_episode(p)
             if success_only and info.meta is not None and not info.meta.success:
                 continue
             if spec is None and info.meta is None:

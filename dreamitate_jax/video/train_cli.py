@@ -168,20 +168,19 @@ def model_config(name: str, width: int, height: int):
 
 
 def _select_episodes(root: str, split: str):
+    """The complete episodes under ``root`` of ``split`` ("all": every one), as the listing's
+    validated :class:`~dreamitate_jax.data.episode.EpisodeInfo` s (ClipLoader takes them
+    without opening them again), and the listing."""
     from dreamitate_jax.data import episode as ep
 
     if not os.path.isdir(root):
         raise ValueError(f"--data: {root} is not a folder")
     listing = ep.list_episodes(root)
     eps = []
-    for p in listing.complete:
-        if split == "all":
-            eps.append(p)
-            continue
-        info = ep.open_episode(p)
+    for info in listing.infos:  # validated by the listing: no episode is opened twice
         s = None if info.meta is None else info.meta.extra.get("split")
-        if s is None or s == split:
-            eps.append(p)
+        if split == "all" or s is None or s == split:
+            eps.append(info)
     if not eps:
         raise ValueError(
             f"--data: no complete episodes with split {split!r} in {root} "
@@ -195,7 +194,7 @@ def _has_target_overlay(episodes) -> bool:
     written by ``dreamitate collect``): a model trained on them expects it in its input."""
     from dreamitate_jax.data import episode as ep
 
-    metas = [ep.open_episode(p).meta for p in episodes[:8]]
+    metas = [(p if isinstance(p, ep.EpisodeInfo) else ep.open_episode(p)).meta for p in episodes[:8]]
     return bool(metas) and all(m is not None and m.extra.get("target_overlay") is not None for m in metas)
 
 

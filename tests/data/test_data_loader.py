@@ -246,3 +246,43 @@ def test_loader_without_frames_packs_each_clip_once(episode_root, monkeypatch):
     with pytest.raises(ValueError, match="some clips have frames"):
         ld.collate([with_f, with_f._replace(frames=None)])
     assert "frames" in clip and clip["frames"].shape[1:] == (25, H, W, 3)
+
+
+def test_validated_infos_load_as_their_paths_do(episode_root, tmp_path, monkeypatch):
+    """ClipLoader takes ``list_episodes(root).infos`` without opening an episode again, and packs
+    the same batches as from the folders; train-video's selection hands it those infos, filtered
+    by split."""
+    from dreamitate_jax.video import train_cli
+
+    listing = ep.list_episodes(episode_root)
+    from_paths = _take(_loader(episode_root), 2)
+    opened = []
+    real_open = ep.open_episode
+    monkeypatch.setattr(ep, "open_episode", lambda p: opened.append(p) or real_open(p))
+    args = dict(width=W, height=H, batch_size=3, seed=0, spec=SPEC, prefetch=2, workers=1, process_index=0,
+                process_count=1)
+    from_infos = _take(ld.ClipLoader(list(listing.infos), **args), 2)
+    assert opened == []
+    for a, b in zip(from_paths, from_infos):
+        assert a.arrays.keys() == b.arrays.keys()
+        for k in a.arrays:
+            np.testing.assert_array_equal(a.arrays[k], b.arrays[k], err_msg=k)
+    monkeypatch.setattr(ep, "open_episode", real_open)
+
+    # split selection: meta extra.split "train" / "test" / unset
+    root = tmp_path / "split"
+    rig = small_rig(64, 36)
+    for i, split in enumerate(("train", "test", None)):
+        f = synthetic_frames(13, 36, 64, 1, seed=i)
+        ep.write_episode(root / f"ep_{i}", f, f, rig, fps=6.0, task="push_shape", seed=i,
+                         extra={} if split is None else {"split": split})
+    names = lambda infos: [i.path.name for i in infos]
+    assert names(train_cli._select_episodes(str(root), "train")[0]) == ["ep_0", "ep_2"]
+    assert names(train_cli._select_episodes(str(root), "test")[0]) == ["ep_1", "ep_2"]
+    assert names(train_cli._select_episodes(str(root), "all")[0]) == ["ep_0", "ep_1", "ep_2"]
+    assert names(train_cli._select_episodes(str(root), "val")[0]) == ["ep_2"]
+    import shutil
+
+    shutil.rmtree(root / "ep_2")
+    with pytest.raises(ValueError, match="no complete episodes with split 'val'"):
+        train_cli._select_episodes(str(root), "val")

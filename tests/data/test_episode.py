@@ -297,6 +297,13 @@ def test_list_episodes_and_overwrite(make_episode, tmp_path):
     assert listing.complete == [a, b]
     assert [p.name for p, _ in listing.incomplete] == ["ep_c", "ep_d.tmp-xyz"]
     assert "missing cam1.mp4, cam2.mp4, rig.json" in listing.incomplete[0][1]
+    # the validated headers come with the listing, in its order, equal to a fresh open
+    assert [i.path for i in listing.infos] == [a, b]
+    for i in listing.infos:
+        fresh = ep.open_episode(i.path)
+        assert (i.video1, i.video2, i.meta) == (fresh.video1, fresh.video2, fresh.meta)
+        assert np.array_equal(i.rig.T_world_cam1, fresh.rig.T_world_cam1)
+    assert ep.list_episodes(root, validate=False).infos == ()
 
     with pytest.raises(ValueError, match="already exists"):
         make_episode("ep_a", root=root, seed=5)
