@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 DEFAULT_SIGMAS = (0.02, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 700.0)
 
 
-def relative_errors(d, x0, split_first: bool = True) -> dict:
+def relative_errors(d, x0) -> dict:
     """``d, x0 (B, T, h, w, C)`` -> relative squared errors: ``first`` (frame 0), ``rest``
     (frames 1..T-1) and ``all``, each summed over the batch before dividing."""
     d = np.asarray(d, np.float64)
@@ -50,10 +50,7 @@ def relative_errors(d, x0, split_first: bool = True) -> dict:
         den = float(np.sum(b ** 2))
         return float(np.sum((a - b) ** 2) / den) if den > 0 else float("nan")
 
-    out = dict(all=rel(d, x0))
-    if split_first:
-        out.update(first=rel(d[:, :1], x0[:, :1]), rest=rel(d[:, 1:], x0[:, 1:]))
-    return out
+    return dict(all=rel(d, x0), first=rel(d[:, :1], x0[:, :1]), rest=rel(d[:, 1:], x0[:, 1:]))
 
 
 def static_prediction(concat, scaling_factor: float):
@@ -93,10 +90,10 @@ def main(argv=None) -> int:
 
     cfg, params, info = MP.load_model(a.checkpoint)
     w, h = int(info["width"]), int(info["height"])
-    paths = ep.list_episodes(a.data).complete[: a.n]
-    if not paths:
+    infos = list(ep.list_episodes(a.data).infos[: a.n])  # validated headers: the loader opens nothing again
+    if not infos:
         raise ValueError(f"{a.data}: no complete episodes")
-    loader = ClipLoader(paths, width=w, height=h, batch_size=len(paths), seed=0, spec=task_spec("push_shape"),
+    loader = ClipLoader(infos, width=w, height=h, batch_size=len(infos), seed=0, spec=task_spec("push_shape"),
                         shuffle=False, workers=4, success_only=False)
     arr = loader.make_batch(0).arrays
     loader.close()
@@ -105,27 +102,30 @@ def main(argv=None) -> int:
     tcfg = TR.TrainConfig(sample_latents=False, edm=dataclasses.replace(edm.EDMConfig(), ucg_rate_context=0.0,
                                                                        ucg_rate_concat=0.0))
     keys = ("frames", "cond_images", "view", "fps_id", "motion_bucket_id")
-    enc = jax.jit(lambda b, k: TR.encode_batch(params, cfg, tcfg, b, k))
+    # params are arguments, not constants folded into the compiled programs
+    enc = jax.jit(lambda p, b, k: TR.encode_batch(p, cfg, tcfg, b, k))
     apply_fn = edm.unet_apply_fn(cfg.unet)
-    den = jax.jit(lambda x, s, c: edm.denoise(apply_fn, params["unet"], x, s, c))
+    den = jax.jit(lambda p, x, s, c: edm.denoise(apply_fn, p, x, s, c))
+    params = jax.tree_util.tree_map(jnp.asarray, params)
 
     t0 = time.time()
     x0s, conds = [], []
     for i in range(0, n, a.batch):
         b = {k: jnp.asarray(arr[k][i:i + a.batch]) for k in keys}
-        x0, c = enc(b, jax.random.fold_in(jax.random.PRNGKey(a.seed), i))
+        x0, c = enc(params, b, jax.random.fold_in(jax.random.PRNGKey(a.seed), i))
         x0s.append(np.asarray(x0))
         conds.append(c)
     x0_all = np.concatenate(x0s)
     static = static_prediction(np.concatenate([np.asarray(c.concat) for c in conds]), cfg.vae.scaling_factor)
+
     def per_frame(d):
         return [round(float(v), 5) for v in np.sum((d - x0_all) ** 2, axis=(0, 2, 3, 4)) / np.sum(x0_all ** 2, axis=(0, 2, 3, 4))]
 
+    noise = np.asarray(jax.random.normal(jax.random.PRNGKey(a.seed + 1), x0_all.shape, jnp.float32))  # one draw, every sigma
     rows = []
     for sigma in a.sigmas:
-        noise = np.asarray(jax.random.normal(jax.random.PRNGKey(a.seed + 1), x0_all.shape, jnp.float32))
         x = x0_all + np.float32(sigma) * noise
-        d = np.concatenate([np.asarray(den(jnp.asarray(x[i:i + a.batch]), jnp.float32(sigma), c))
+        d = np.concatenate([np.asarray(den(params["unet"], jnp.asarray(x[i:i + a.batch]), jnp.float32(sigma), c))
                             for i, c in zip(range(0, n, a.batch), conds)])
         if not np.isfinite(d).all():
             raise FloatingPointError(f"denoiser output not finite at sigma {sigma}")
