@@ -51,6 +51,17 @@ def _env():
     return env
 
 
+def _xla_cache(tmp_path: Path) -> Path:
+    """The suite's persistent compilation cache ($DREAMITATE_JAX_CACHE, tests/conftest.py) for the
+    training subprocesses, so that a rerun loads their executables instead of compiling them (the
+    key covers program, flags and devices); a folder in ``tmp_path`` when that cache is off. Within
+    one test every run reads what the first compiled either way (same flags, same executables)."""
+    from dreamitate_jax.jaxcache import default_cache_dir
+
+    d = default_cache_dir()
+    return d if d is not None else tmp_path / "xla_cache"
+
+
 def _restore_raw(step_dir: Path):
     import orbax.checkpoint as ocp
 
@@ -119,7 +130,7 @@ def test_checkpointer_round_trip_keep_and_guard(tmp_path):
 @pytest.mark.slow
 def test_sigkill_and_resume_matches_uninterrupted(tmp_path):
     data = make_episodes(tmp_path / "data")
-    cache = tmp_path / "xla_cache"
+    cache = _xla_cache(tmp_path)
     common = [
         sys.executable, str(SCRIPT), "--task", "push_shape", "--config", "tiny", "--data", str(data),
         "--steps", "6", "--batch-size", "2", "--checkpoint-every", "2", "--log-every", "1",
@@ -236,7 +247,7 @@ def test_train_video_frozen_vae_pack_time_budget_and_export(tmp_path):
     args = ["--task", "push_shape", "--config", "tiny", "--data", str(data), "--out", str(tmp_path / "run"),
             "--vae", str(tmp_path / "vae"), "--steps", "3", "--batch-size", "2", "--checkpoint-every", "100",
             "--sample-every", "0", "--no-progress", "--workers", "1", "--sync-checkpoints", "--lr", "0.05",
-            "--compilation-cache", str(tmp_path / "xla")]
+            "--compilation-cache", str(_xla_cache(tmp_path))]
     # one run: stops after its first step (a deadline long past) with a checkpoint, then exports. In a
     # subprocess (the script form of ``train_cli.main``) with the SIGKILL test's fast-compile XLA
     # flags: the in-process run compiled the train step at full optimisation (~2.5x slower)

@@ -36,6 +36,12 @@ from dreamitate_jax.video import edm, embedder as E, pipeline as P, sharding as 
 root, out_dir = sys.argv[1], sys.argv[2]
 LR, EPS, CLIP, EMA = (float(x) for x in sys.argv[3:7])
 assert jax.device_count() == 4, jax.devices()
+# the suite's persistent compilation cache ($DREAMITATE_JAX_CACHE, tests/conftest.py): a rerun loads
+# the three steps' executables instead of compiling them again. Safe: JAX's cache key covers the
+# lowered program (its shardings included), the compile options with the device assignment, the
+# devices and XLA_FLAGS, so each of the 1-device / dp4 / dp2 x fsdp2 steps only ever gets its own
+from dreamitate_jax.jaxcache import enable_compilation_cache
+enable_compilation_cache()
 spec = importlib.util.spec_from_file_location("tv", root + "/experiments/train_video.py")
 tv = importlib.util.module_from_spec(spec); spec.loader.exec_module(tv)
 tiny = tv.model_config("tiny", 8, 8)
