@@ -69,6 +69,10 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--strips", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--guidance", type=float, default=1.0,
+                   help="constant classifier-free guidance scale (1.0: no unconditional pass; the released "
+                        "Dreamitate code samples with 2.0). Constant, not SVD's per-frame ramp: the stereo "
+                        "clip's frames are camera 1 then camera 2, so a ramp would guide the views unequally")
     a = p.parse_args(argv)
     from dreamitate_jax.jaxcache import enable_compilation_cache
 
@@ -89,6 +93,8 @@ def main(argv=None) -> int:
     from dreamitate_jax.video import pipeline as P
     from dreamitate_jax.video.train_cli import _strip
 
+    if not np.isfinite(a.guidance):
+        raise ValueError(f"--guidance: expected a finite scale, got {a.guidance}")
     if a.source != "real" and not a.checkpoint:
         raise ValueError(f"--source {a.source} needs --checkpoint")
     if a.source == "generate":
@@ -129,7 +135,7 @@ def main(argv=None) -> int:
             key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
             v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
                                num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
-                               motion_bucket_id=int(info["motion_bucket_id"]))
+                               motion_bucket_id=int(info["motion_bucket_id"]), guidance=a.guidance)
             vids.append(np.asarray(jax.device_get(v)))
         vids = np.concatenate(vids)
     gen_s = time.time() - t0
@@ -167,7 +173,8 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tracked = [r["dist_m"] for r in rows if "dist_m" in r]
-    res = dict(source=a.source, checkpoint=None if a.checkpoint is None else str(a.checkpoint), n=len(rows), radius_m=a.radius, hit_fraction=hits / max(len(rows), 1),
+    res = dict(source=a.source, checkpoint=None if a.checkpoint is None else str(a.checkpoint), n=len(rows), radius_m=a.radius,
+               guidance=a.guidance if a.source == "generate" else None, hit_fraction=hits / max(len(rows), 1),
                untracked=[r["episode"] for r in rows if r["valid_frames"] == 0],
                # an untracked dream counts as infinitely far; a median past them is written as null
                median_dist_m=_finite_or_none(np.median([r.get("dist_m", np.inf) for r in rows])) if rows else None,

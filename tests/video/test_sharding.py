@@ -40,6 +40,7 @@ assert jax.device_count() == 4, jax.devices()
 # the three steps' executables instead of compiling them again. Safe: JAX's cache key covers the
 # lowered program (its shardings included), the compile options with the device assignment, the
 # devices and XLA_FLAGS, so each of the 1-device / dp4 / dp2 x fsdp2 steps only ever gets its own
+# executable back.
 from dreamitate_jax.jaxcache import enable_compilation_cache
 enable_compilation_cache()
 spec = importlib.util.spec_from_file_location("tv", root + "/experiments/train_video.py")
