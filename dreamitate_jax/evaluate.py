@@ -56,7 +56,7 @@ import numpy as np
 
 from .camera import atomic_write_bytes, atomic_write_npz
 
-__all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "hide_arm_geoms",
+__all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "checkpoint_digest", "hide_arm_geoms",
            "push_target_overlay",
            "render_observation", "render_tool_clip", "trial_seed", "build_parser", "main"]
 
@@ -379,10 +379,42 @@ class EvalConfig:
                                    samples=pick(self.samples, a.samples), chunks=pick(self.chunks, a.chunks))
 
     def fingerprint(self, policy_cfg, checkpoint=None) -> str:
-        d = dict(checkpoint=None if checkpoint is None else os.path.abspath(str(checkpoint)), task=self.task,
+        """What a finished trial must match to be reused: the scenes, the loop's settings, the
+        policy's config and the checkpoint's *content* (:func:`checkpoint_digest`), so that a
+        checkpoint moved elsewhere keeps its trials and one retrained in place does not."""
+        d = dict(checkpoint=None if checkpoint is None else checkpoint_digest(checkpoint), task=self.task,
                  split=self.split, seed=self.seed, samples=self.samples, chunks=self.chunks, resample=self.resample, camera_size=self.camera_size, target_overlay=self.target_overlay,
                  policy=dataclasses.asdict(policy_cfg))
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+_DIGEST_WHOLE = 64 << 20  # files up to this size are hashed whole, larger ones sampled
+_DIGEST_PIECE = 4 << 20
+
+
+def checkpoint_digest(path) -> str:
+    """A content digest of a checkpoint (a folder, recursively, or one file): each file's
+    relative name, size and SHA-256 -- of the whole file up to 64 MiB, of its first, middle and
+    last 4 MiB beyond (a retrained weight file differs throughout). Notes (``*.md``) are left out. Raises ``ValueError`` for a missing path."""
+    root = Path(path)
+    if not root.exists():
+        raise ValueError(f"{root}: checkpoint does not exist")
+    files = [root] if root.is_file() else sorted(f for f in root.rglob("*") if f.is_file() and f.suffix != ".md")
+    h = hashlib.sha256()
+    for f in files:
+        n = f.stat().st_size
+        fh = hashlib.sha256()
+        with open(f, "rb") as fp:
+            if n <= _DIGEST_WHOLE:
+                for block in iter(lambda: fp.read(1 << 20), b""):
+                    fh.update(block)
+            else:
+                for start in (0, n // 2 - _DIGEST_PIECE // 2, n - _DIGEST_PIECE):
+                    fp.seek(start)
+                    fh.update(fp.read(_DIGEST_PIECE))
+        name = f.name if f == root else f.relative_to(root).as_posix()
+        h.update(f"{name}\0{n}\0{fh.hexdigest()}\n".encode())
+    return h.hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------- execution

@@ -146,3 +146,38 @@ def test_cli_errors(tmp_path, capsys):
     rc = cli.main(["evaluate", "--task", "juggling", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "juggling" in err and "unknown task" in err
+
+
+def test_checkpoint_digest_follows_content_not_path(tmp_path, monkeypatch):
+    """Finished trials are reused for the same checkpoint content wherever it lies, never for a
+    checkpoint retrained in place (the fingerprint once held the folder's path)."""
+    a, b = tmp_path / "a", tmp_path / "elsewhere" / "b"
+    for d in (a, b):
+        (d / "sub").mkdir(parents=True)
+        (d / "pipeline.json").write_text('{"x": 1}')
+        (d / "sub" / "params.safetensors").write_bytes(bytes(range(256)) * 40)
+    (b / "README.md").write_text("a note")  # notes do not count
+    da = ev.checkpoint_digest(a)
+    assert da == ev.checkpoint_digest(b) == ev.checkpoint_digest(str(a))
+    cfg, pcfg = ev.EvalConfig(trials=1), dp.PolicyConfig(width=W, height=H)
+    assert cfg.fingerprint(pcfg, a) == cfg.fingerprint(pcfg, b) != cfg.fingerprint(pcfg, None)
+    raw = bytearray((b / "sub" / "params.safetensors").read_bytes())
+    raw[5000] ^= 1  # one bit of the weights
+    (b / "sub" / "params.safetensors").write_bytes(bytes(raw))
+    assert ev.checkpoint_digest(b) != da and cfg.fingerprint(pcfg, b) != cfg.fingerprint(pcfg, a)
+    (a / "sub" / "params.safetensors").rename(a / "sub" / "other.safetensors")  # a renamed file counts
+    assert ev.checkpoint_digest(a) != da
+    # a large file is sampled at its start, middle and end: a change in each is seen
+    monkeypatch.setattr(ev, "_DIGEST_WHOLE", 1000)
+    monkeypatch.setattr(ev, "_DIGEST_PIECE", 100)
+    big = tmp_path / "big.bin"
+    data = bytearray(10_000)
+    big.write_bytes(bytes(data))
+    d0 = ev.checkpoint_digest(big)
+    for at in (10, 5000, 9990):
+        changed = bytearray(data)
+        changed[at] = 1
+        big.write_bytes(bytes(changed))
+        assert ev.checkpoint_digest(big) != d0
+    with pytest.raises(ValueError, match="does not exist"):
+        ev.checkpoint_digest(tmp_path / "missing")
