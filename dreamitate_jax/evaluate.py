@@ -582,7 +582,11 @@ def _trial_key(seed: int, index: int, chunk: int, attempt: int):
     return np.asarray(jax.random.fold_in(jax.random.fold_in(k, chunk), attempt))
 
 
-def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timers: dict, renderers: dict):
+def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timers: dict, renderers: dict,
+               note: Callable = lambda msg, done: None):
+    """One block of trials through every chunk. ``note(msg, done)`` hears where the block is:
+    before each chunk's planning (``done`` False) and after its execution (True, with the
+    chunk's plan counts and stage times)."""
     import jax
 
     from .policy.dreamitate import StereoObs
@@ -590,7 +594,11 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
     R = cfg.samples
     for tr in trials:
         tr.reset(R)
+    span = f"trials {trials[0].index}-{trials[-1].index}" if len(trials) > 1 else f"trial {trials[0].index}"
     for chunk in range(cfg.chunks):
+        t_chunk, before = time.time(), dict(timers)
+        n_obs = len(trials) if chunk == 0 else len(trials) * R
+        note(f"{span}, chunk {chunk + 1}/{cfg.chunks}: planning from {n_obs} observations", False)
         # ---- observe + plan (chunk 0: one observation per trial, R samples; later: one per rollout)
         t = time.time()
         obs, keys, owners = [], [], []
@@ -618,9 +626,11 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
                 chosen[(tr.index, r)] = (plan, s, 1, ob, tr)
                 if not plan.usable[s]:
                     retry.append((tr, r, ob))
+        n_flagged, n_resampled = len(retry), 0
         for attempt in range(1, cfg.resample + 1):
             if not retry:
                 break
+            n_resampled += len(retry)
             for tr, r, _ in retry:
                 p, s, a, ob, _ = chosen[(tr.index, r)]
                 tr.records[r].setdefault("flagged", []).append(dict(chunk=chunk, attempt=a - 1, reason=p.reason[s]))
@@ -667,6 +677,10 @@ def _run_block(trials: list, policy, cfg: EvalConfig, executor: _Executor, timer
                 else:  # a skipped plan: the state stays
                     rec.update(tr.adapter.score(tr.scene, tr.mj, q0, q0[None]))
                 tr.home_arms(r)
+        dt = {k: timers[k] - before.get(k, 0.0) for k in ("generate", "track", "execute") if k in timers}
+        note(f"{span}, chunk {chunk + 1}/{cfg.chunks}: {len(chosen)} plans, {n_flagged} flagged, "
+             f"{n_resampled} re-sampled, {len(chosen) - len(jobs)} skipped; {time.time() - t_chunk:.1f} s ("
+             + ", ".join(f"{k} {v:.1f} s" for k, v in dt.items()) + ")", True)
 
 
 def _timed_act(policy, obs, keys, samples, timers):
@@ -721,6 +735,20 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
         f"model {policy.cfg.width}x{policy.cfg.height}, {policy.cfg.num_steps} sampler steps")
     bar = tqdm(total=cfg.trials, initial=len(finished), desc="trials", unit="trial", disable=not cfg.progress,
                file=sys.stderr)
+    shown = dict(stage="", score="")  # the bar's postfix
+
+    def note(msg, done):
+        """Where a block is: the bar's postfix while a chunk runs (a block of push-shape trials
+        can take most of an hour on a CPU), one line when a chunk is done (the log alone
+        without the bar)."""
+        if cfg.progress:
+            shown["stage"] = msg.split(": ", 1)[0] + ("" if done else " ...")
+            bar.set_postfix_str(", ".join(v for v in shown.values() if v))
+            if done:
+                bar.write(f"[evaluate] {msg}", file=sys.stderr)
+        elif done:
+            log(f"[evaluate] {msg}")
+
     for b in range(0, len(pending), cfg.block):
         idx = pending[b:b + cfg.block]
         trials = []
@@ -732,7 +760,7 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
             trials.append(tr)
         renderers = {tr.index: render.Renderer(tr.mj_obs, int(cam[0]), int(cam[1])) for tr in trials}
         try:
-            _run_block(trials, policy, cfg, executor, timers, renderers)
+            _run_block(trials, policy, cfg, executor, timers, renderers, note)
         finally:
             for r in renderers.values():
                 r.close()
@@ -741,7 +769,8 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
             finished[tr.index] = rec
             bar.update(1)
             h = adapter.headline[0]
-            bar.set_postfix({h: f"{np.mean([finished[k][h] for k in finished]):.3f}"})
+            shown["score"] = f"{h}={np.mean([finished[k][h] for k in finished]):.3f}"
+            bar.set_postfix_str(", ".join(v for v in shown.values() if v))
     bar.close()
     results = _summarise(finished, cfg, policy, backend, checkpoint, time.time() - t_start, timers, cam, fp)
     _atomic_json(out / "results.json", results)

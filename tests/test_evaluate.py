@@ -95,9 +95,15 @@ def test_closed_loop_bookkeeping_and_rerun(tmp_path):
 
     policy = dp.DreamitatePolicy(dp.PolicyConfig(width=W, height=H, samples=2), generate_fn, tracker)
     cfg = ev.EvalConfig(trials=1, samples=2, chunks=2, resample=0, backend="c", figures=1, videos=1, progress=False)
-    res = ev.evaluate(policy, cfg, tmp_path, log=lambda *a: None)
+    logs = []
+    res = ev.evaluate(policy, cfg, tmp_path, log=logs.append)
     # generation: chunk 0 one batch of 2 samples (one observation), chunk 1 one per rollout
     assert gen_calls == [2, 2] and tracker.calls == 4
+    # without the bar, a line per chunk says where the run is
+    chunk_lines = [m for m in logs if ", chunk " in m]
+    assert [m.split(";")[0] for m in chunk_lines] == [
+        f"[evaluate] trial 0, chunk {c}/2: 2 plans, 0 flagged, 0 re-sampled, 0 skipped" for c in (1, 2)]
+    assert all("generate" in m and "track" in m and "execute" in m for m in chunk_lines)
     # reference: a plain script of the same loop -- execute, send the arm home, execute again.
     # The pushes are chaotic (a 5e-8 m change of the waypoints moves the IoU by 0.1), so the
     # reference executes exactly what the policy hands over: the truth through camera 1 and back

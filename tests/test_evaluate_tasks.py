@@ -131,10 +131,13 @@ def test_success_task_with_the_demonstrators_trajectory(task, tmp_path):
         outs[-1] = outs[-1]._replace(valid=np.zeros(N_VIEW_FRAMES, bool))
         return tuple(outs) if K > 1 else outs[0]
 
+    logs = []
     res2 = ev.evaluate(dp.DreamitatePolicy(cfg, generate_fn, broken),
-                       ev.EvalConfig(task=task, trials=1, seed=SEED, backend="c", resample=0, figures=0, videos=0,
-                                     progress=False), tmp_path / "flagged", log=lambda *a: None)
+                       ev.EvalConfig(task=task, trials=1, seed=SEED, backend="c", resample=1, figures=0, videos=0,
+                                     progress=False), tmp_path / "flagged", log=logs.append)
     assert res2["skipped_plans"] == 1 and res2["successes"] == 0
+    assert [m.split(";")[0] for m in logs if ", chunk " in m] == [
+        "[evaluate] trial 0, chunk 1/1: 1 plans, 1 flagged, 1 re-sampled, 1 skipped"]
     reason = res2["flagged"][0]["reason"]
     assert "0 of 12 frames valid" in reason and (K == 1 or reason.startswith(adapter.tools[-1] + ":"))
 
