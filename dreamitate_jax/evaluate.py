@@ -28,7 +28,7 @@ For each trial (a test scene built from ``(seed, trial index)``):
 
 Outputs in ``--out``: ``trials/trial_<i>.json`` (+ ``.npz`` with plans and recorded states;
 a rerun skips finished trials), ``results.json`` (mIoU, mean rotation error, per trial,
-flagged plans, seconds), ``figures/trial_<i>.png`` (the input image with the target overlay
+flagged plans, seconds; rewritten after every block with ``complete: false`` until the last), ``figures/trial_<i>.png`` (the input image with the target overlay
 and the executed tool trajectory projected, above a strip of the generated stereo video), and
 ``videos/trial_<i>.mp4`` (the best rollout's execution rendered from the recorded states).
 
@@ -771,8 +771,12 @@ def evaluate(policy, cfg: EvalConfig, out_dir, checkpoint: Optional[str] = None,
             h = adapter.headline[0]
             shown["score"] = f"{h}={np.mean([finished[k][h] for k in finished]):.3f}"
             bar.set_postfix_str(", ".join(v for v in shown.values() if v))
+        if len(finished) < cfg.trials:  # the scores so far, should the run be stopped here
+            partial = _summarise(finished, cfg, policy, backend, checkpoint, time.time() - t_start, timers, cam, fp)
+            _atomic_json(out / "results.json", dict(partial, complete=False))
     bar.close()
     results = _summarise(finished, cfg, policy, backend, checkpoint, time.time() - t_start, timers, cam, fp)
+    results["complete"] = True
     _atomic_json(out / "results.json", results)
     return results
 

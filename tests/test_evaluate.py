@@ -143,6 +143,35 @@ def test_closed_loop_bookkeeping_and_rerun(tmp_path):
                     log=lambda *a: None)
 
 
+@pytest.mark.xla_opt  # tracks clips (tests/conftest.py)
+def test_results_after_every_block_and_a_stopped_run_resumes(tmp_path):
+    """results.json holds the finished trials' scores after every block (``complete`` false), so a
+    run stopped between blocks still has its scores, and the rerun goes on from there."""
+    sc = _scene(0, size=(2 * W, 2 * H))
+    tracker = _TruthTracker(sc)
+    gen_calls = []
+
+    def generate_fn(im1, im2, keys):
+        gen_calls.append(len(im1))
+        if len(gen_calls) == 2:  # the second block's planning: the run is "killed" here
+            raise KeyboardInterrupt
+        return np.zeros((len(im1), 25, H, W, 3), np.uint8)
+
+    policy = dp.DreamitatePolicy(dp.PolicyConfig(width=W, height=H, samples=1), generate_fn, tracker)
+    cfg = ev.EvalConfig(trials=2, samples=1, chunks=1, resample=0, backend="c", block=1, figures=0, videos=0,
+                        progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(policy, cfg, tmp_path, log=lambda *a: None)
+    part = json.loads((tmp_path / "results.json").read_text())
+    assert part["complete"] is False and part["trials"] == 1 and [t["trial"] for t in part["per_trial"]] == [0]
+    rec0 = json.loads((tmp_path / "trials" / "trial_00000.json").read_text())
+    assert part["mIoU"] == rec0["iou"] and not (tmp_path / "trials" / "trial_00001.json").exists()
+    res = ev.evaluate(policy, cfg, tmp_path, log=lambda *a: None)  # goes on with trial 1 only
+    assert len(gen_calls) == 3 and res["complete"] is True and res["trials"] == 2
+    assert res["per_trial"][0] == part["per_trial"][0]
+    assert json.loads((tmp_path / "results.json").read_text())["complete"] is True
+
+
 def test_cli_errors(tmp_path, capsys):
     from dreamitate_jax import cli
 
