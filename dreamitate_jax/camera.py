@@ -374,6 +374,32 @@ class StereoRig:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2))
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it (``os.umask`` can only be read by setting it,
+    which would race with other threads creating files); Linux's /proc, else the set-and-restore."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+def as_created(path_or_fd, directory: bool = False) -> None:
+    """Give a temporary file or folder (``tempfile.mkstemp`` / ``mkdtemp`` make them 0600 / 0700)
+    the mode a plain ``open`` / ``mkdir`` would have given it, before it is renamed into place: the
+    files this package writes atomically are as readable as the user's umask allows, not private."""
+    mode = (0o777 if directory else 0o666) & ~_umask()
+    if isinstance(path_or_fd, int):
+        os.fchmod(path_or_fd, mode)
+    else:
+        os.chmod(path_or_fd, mode)
+
+
 def atomic_write_text(path, text: str) -> None:
     """Write ``text`` to ``path`` so that readers see the old file or the whole new one, never a part."""
     atomic_write_bytes(path, text.encode("utf-8"))
@@ -399,6 +425,7 @@ def atomic_write_folder(path, fill) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
+        as_created(tmp, directory=True)
         fill(tmp)
         old = None
         if path.exists():
@@ -419,6 +446,7 @@ def atomic_write_bytes(path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        as_created(fd)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -244,3 +244,37 @@ def test_atomic_write_npz_round_trip_and_failure_leaves_old_file(tmp_path, monke
     with np.load(p) as z:
         np.testing.assert_array_equal(z["x"], np.arange(4))
     assert sorted(f.name for f in tmp_path.iterdir()) == ["a.npz"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_atomic_writes_have_the_modes_of_plain_writes(tmp_path, umask):
+    """Files and folders written through a temporary sibling get the mode ``open`` / ``mkdir``
+    would give them under the umask (mkstemp / mkdtemp make them private: 0600 / 0700)."""
+    import os
+    import stat
+
+    from dreamitate_jax.camera import _umask, atomic_write_bytes, atomic_write_folder
+    from dreamitate_jax.data.episode import write_episode
+    from dreamitate_jax.data.video_io import write_video
+    from dreamitate_jax.video.weights import save_safetensors
+
+    old = os.umask(umask)
+    try:
+        assert _umask() == umask
+        mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)
+        atomic_write_bytes(tmp_path / "a.bin", b"x")
+        atomic_write_folder(tmp_path / "pack", lambda d: (d / "f.txt").write_text("y"))
+        frames = np.zeros((3, 16, 16, 3), np.uint8)
+        write_video(tmp_path / "v.mp4", frames, fps=6.0)
+        save_safetensors({"w": np.zeros(3, np.float32)}, tmp_path / "w.safetensors")
+        write_episode(tmp_path / "ep", frames, frames, StereoRig.paper_default().crop_resize(16, 16), fps=6.0)
+        (tmp_path / "plain.txt").write_text("z")
+        os.mkdir(tmp_path / "plain_dir")
+        f_mode, d_mode = mode(tmp_path / "plain.txt"), mode(tmp_path / "plain_dir")
+        assert (f_mode, d_mode) == (0o666 & ~umask, 0o777 & ~umask)
+        for f in ("a.bin", "pack/f.txt", "v.mp4", "w.safetensors"):
+            assert mode(tmp_path / f) == f_mode, f
+        for d in ("pack", "ep"):
+            assert mode(tmp_path / d) == d_mode, d
+    finally:
+        os.umask(old)

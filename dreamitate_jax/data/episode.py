@@ -51,7 +51,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from ..camera import StereoRig
+from ..camera import StereoRig, as_created
 from . import video_io
 from .video_io import VideoInfo
 
@@ -343,6 +343,7 @@ class EpisodeWriter:
             raise ValueError(f"{self.path}: episode already exists (pass overwrite=True to replace it)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp: Path | None = Path(tempfile.mkdtemp(dir=self.path.parent, prefix=self.path.name + TMP_MARK))
+        as_created(self.tmp, directory=True)
         self._writers: list[video_io.Mp4Writer] = []
         try:
             for name in (CAM1_FILE, CAM2_FILE):

@@ -36,6 +36,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from ..camera import as_created
 from . import clips as clips_mod
 from . import episode as ep
 
@@ -337,6 +338,7 @@ class ClipLoader:
             d = {k: np.asarray(v) for k, v in clip._asdict().items() if v is not None}
             fd, tmp = tempfile.mkstemp(dir=cache.parent, prefix="." + cache.name, suffix=".tmp")
             try:
+                as_created(fd)
                 with os.fdopen(fd, "wb") as f:
                     np.savez(f, **d)
                 os.replace(tmp, cache)

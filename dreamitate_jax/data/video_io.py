@@ -312,6 +312,9 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> None
     os.close(fd)
     writer = None
     try:
+        from ..camera import as_created  # here: this module imports nothing of the package at load
+
+        as_created(tmp)
         writer = Mp4Writer(tmp, w, h, fps)
         for frame in frames:
             writer.write(frame)

@@ -57,6 +57,8 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from ..camera import as_created
+
 __all__ = [
     "load_safetensors",
     "save_safetensors",
@@ -178,6 +180,7 @@ def save_safetensors(tensors: Mapping[str, np.ndarray], path: str | os.PathLike,
         raise ValueError(f"{path}: directory {d} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=d)
     try:
+        as_created(fd)
         with os.fdopen(fd, "wb") as f:
             f.write(struct.pack("<Q", len(hdr)))
             f.write(hdr)
