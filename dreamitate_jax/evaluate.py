@@ -28,8 +28,9 @@ For each trial (a test scene built from ``(seed, trial index)``):
 
 Outputs in ``--out``: ``trials/trial_<i>.json`` (+ ``.npz`` with plans and recorded states;
 a rerun skips finished trials), ``results.json`` (mIoU, mean rotation error, per trial,
-flagged plans, seconds; rewritten after every block with ``complete: false`` until the last), ``figures/trial_<i>.png`` (the input image with the target overlay
-and the executed tool trajectory projected, above a strip of the generated stereo video), and
+flagged plans, seconds; rewritten after every block with ``complete: false`` until the last),
+``figures/trial_<i>.png`` (the input image with the target overlay and the executed tool
+trajectory projected, above a strip of the generated stereo video), and
 ``videos/trial_<i>.mp4`` (the best rollout's execution rendered from the recorded states).
 
 Tasks plug in through :class:`TaskAdapter` (scene, metric, tools, shared-model key, the
@@ -56,8 +57,8 @@ import numpy as np
 
 from .camera import atomic_write_bytes, atomic_write_npz
 
-__all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "checkpoint_digest", "hide_arm_geoms",
-           "push_target_overlay",
+__all__ = ["TaskAdapter", "TASK_ADAPTERS", "task_adapter", "EvalConfig", "evaluate", "checkpoint_digest",
+           "hide_arm_geoms", "push_target_overlay",
            "render_observation", "render_tool_clip", "trial_seed", "build_parser", "main"]
 
 HIDDEN_GROUP = 5  # MjvOption shows geom groups 0-2 by default
