@@ -396,7 +396,8 @@ _DIGEST_PIECE = 4 << 20
 def checkpoint_digest(path) -> str:
     """A content digest of a checkpoint (a folder, recursively, or one file): each file's
     relative name, size and SHA-256 -- of the whole file up to 64 MiB, of its first, middle and
-    last 4 MiB beyond (a retrained weight file differs throughout). Notes (``*.md``) are left out. Raises ``ValueError`` for a missing path."""
+    last 4 MiB beyond (a retrained weight file differs throughout). Notes (``*.md``) are left
+    out. Raises ``ValueError`` for a missing path."""
     root = Path(path)
     if not root.exists():
         raise ValueError(f"{root}: checkpoint does not exist")
