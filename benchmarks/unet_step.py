@@ -72,7 +72,7 @@ def parse_args(argv=None):
                          "before), xla_short_attn (XLA attention for key sequences < 64, now the default), "
                          "cudnn_short_attn (cuDNN for them, where even), fused_qkv (self-attention's "
                          "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), split_geglu (its "
-                         "projection as two GEMMs), "
+                         "projection as two GEMMs), mgpu_attn (jax's Mosaic GPU flash-attention kernel where the shapes allow), "
                          "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3)")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
@@ -233,6 +233,8 @@ def main(argv=None):
                 kw["temporal_conv"] = "conv"
             elif part == "xla_attention":
                 kw["attention_impl"] = "xla"
+            elif part == "mgpu_attn":  # jax's Mosaic GPU flash attention where it applies (unet.mgpu_attention_blocks)
+                kw["attention_impl"] = "mgpu"
             elif part == "pallas_geglu":  # the fused Pallas GEGLU kernel (UNetConfig.geglu="pallas")
                 kw["geglu"] = "pallas"
             elif part == "split_geglu":  # the GEGLU projection as two GEMMs (UNetConfig.geglu="split")

@@ -31,7 +31,7 @@ def _cmd_demo(args) -> int:
     from .demo import run_demo
 
     return run_demo(out_dir=args.out, seed=args.seed, checkpoint=args.checkpoint, trials=args.trials,
-                    samples=args.samples, chunks=args.chunks, steps=args.steps)
+                    samples=args.samples, chunks=args.chunks, steps=args.steps, oracle=args.oracle)
 
 
 def _cmd_track(args) -> int:
@@ -64,7 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the whole loop on a few held-out push-shape scenes with the shipped small "
                                     "model (CPU, minutes)")
     d.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
-    d.add_argument("--checkpoint", default=None, help="model folder (default: assets/checkpoints/push_shape_small)")
+    d.add_argument("--checkpoint", default=None, help="model folder (default: assets/checkpoints/push_shape_small, "
+                                                      "else the shipped push_shape_small_wip)")
+    d.add_argument("--oracle", action="store_true", help="no model: the loop behind the generator on oracle dreams "
+                                                         "(each scene's own demonstration as the dream)")
     d.add_argument("--trials", type=int, default=2, help="held-out test scenes")
     d.add_argument("--samples", type=int, default=1, help="rollouts per scene (the paper scores the best of 4; 1 keeps a CPU run short)")
     d.add_argument("--chunks", type=int, default=1, help="executed plans per rollout (re-planning in between)")

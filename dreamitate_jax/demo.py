@@ -1,7 +1,9 @@
 """``dreamitate demo``: the whole Dreamitate loop on a few held-out push-shape scenes.
 
-With the shipped small model (``assets/checkpoints/push_shape_small``, 192x112, trained on our
-simulated human-like demonstrations) it runs the evaluation harness
+With the shipped small model (``assets/checkpoints/push_shape_small`` when a better model is
+put there, else the work-in-progress ``push_shape_small_wip``: 192x112, trained on our simulated
+human-like demonstrations; on the 32 test scenes of P7 it reaches an mIoU of 0.397 against the
+paper's 0.731, experiments/RESULTS.md) it runs the evaluation harness
 (:mod:`dreamitate_jax.evaluate`) on ``--trials`` test scenes (unseen shapes: digits and
 polygons): render the stereo pair without the robot, generate stereo videos of the tool doing
 the task, track the tool in both views and fuse them, execute the trajectory with the
@@ -9,7 +11,8 @@ simulated UR5e, score the push (IoU with the target, rotation error; the best of
 rollouts). It prints the metrics and where the pictures and the video are. On a CPU the
 defaults (2 scenes, 1 rollout each, re-sampled once if its tracking fails, 1 chunk) are sized
 for a few minutes; the paper-size evaluation is ``dreamitate evaluate --trials 32 --samples 4``
-on a GPU.
+on a GPU. ``oracle=True`` (``--oracle``), or no model in the repository, runs the loop behind
+the generator on oracle dreams instead (:func:`run_oracle_demo`).
 """
 from __future__ import annotations
 
@@ -18,30 +21,43 @@ import time
 from pathlib import Path
 
 DEFAULT_CHECKPOINT = Path("assets") / "checkpoints" / "push_shape_small"
+# shipped until a model that reaches the paper's figures replaces it as DEFAULT_CHECKPOINT
+WIP_CHECKPOINT = Path("assets") / "checkpoints" / "push_shape_small_wip"
 
 
 def default_checkpoint() -> Path:
     """The shipped model: ``assets/checkpoints/push_shape_small`` of the repository (or of the
-    current folder)."""
-    repo = Path(__file__).resolve().parents[1] / DEFAULT_CHECKPOINT
-    return repo if repo.is_dir() or not DEFAULT_CHECKPOINT.is_dir() else DEFAULT_CHECKPOINT
+    current folder), else ``push_shape_small_wip``; the first candidate if neither exists."""
+    root = Path(__file__).resolve().parents[1]
+    cands = [p for rel in (DEFAULT_CHECKPOINT, WIP_CHECKPOINT) for p in (root / rel, rel)]
+    return next((p for p in cands if p.is_dir()), cands[0])
 
 
 def run_demo(out_dir: str = "out/demo", seed: int = 0, checkpoint: str | None = None, trials: int = 2,
-             samples: int = 1, chunks: int = 1, steps: int | None = None, progress: bool = True) -> int:
+             samples: int = 1, chunks: int = 1, steps: int | None = None, progress: bool = True,
+             oracle: bool = False) -> int:
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     from .evaluate import EvalConfig, _overlay_setting, evaluate, load_policy, print_results
 
+    if oracle:
+        if checkpoint is not None:
+            raise ValueError("--oracle runs without a model: leave out --checkpoint")
+        return run_oracle_demo(out_dir, seed, trials, progress)
     ck = Path(checkpoint) if checkpoint is not None else default_checkpoint()
     if not ck.is_dir():
         if checkpoint is not None:
             raise ValueError(f"--checkpoint: folder {ck} is missing")
+        print(f"[demo] no trained video model at {DEFAULT_CHECKPOINT} or {WIP_CHECKPOINT}")
         return run_oracle_demo(out_dir, seed, trials, progress)
     t0 = time.time()
     print(f"[demo] loading {ck}")
     policy, info = load_policy(str(ck), "push_shape", steps=steps)
     print(f"[demo] model {policy.cfg.width}x{policy.cfg.height}, {policy.cfg.num_steps} sampler steps, "
           f"trained steps: {info.get('train_steps', '?')}")
+    if ck.name == WIP_CHECKPOINT.name:
+        print(f"[demo] {ck.name} is a work-in-progress model: it pushes the shapes towards their targets but "
+              "reaches about half of the paper's mIoU (its README.md, experiments/RESULTS.md); "
+              "`dreamitate demo --oracle` runs the loop on oracle dreams")
     cfg = EvalConfig(task="push_shape", split="test", trials=trials, seed=seed, samples=samples, chunks=chunks,
                      resample=1, backend="auto", target_overlay=_overlay_setting("auto", info), block=trials,
                      figures=trials, videos=1, progress=progress)
@@ -74,8 +90,7 @@ def run_oracle_demo(out_dir: str, seed: int, trials: int, progress: bool = True,
     from .tracking.mesh import load_mesh
 
     t0 = time.time()
-    print(f"[demo] no trained video model at {DEFAULT_CHECKPOINT} (it is trained on a GPU by "
-          "experiments/train_small_push.py).\n[demo] Running the loop behind the generator with ORACLE DREAMS: each "
+    print("[demo] Running the loop behind the generator with ORACLE DREAMS: each "
           "scene's stereo video is the human-like demonstrator's own push, rendered by MuJoCo; tracking, fusion, "
           "IK, execution and scoring are the real ones.")
     cfg = dp.PolicyConfig(width=width, height=height, samples=1)

@@ -855,7 +855,8 @@ def _summarise(finished, cfg, policy, backend, checkpoint, seconds, timers, cam,
     return dict(
         task=cfg.task, policy=pname, split=cfg.split, trials=len(recs), samples=cfg.samples, chunks=cfg.chunks,
         seed=cfg.seed, checkpoint=checkpoint, fingerprint=fp, **scores, paper=paper, per_trial=per_trial,
-        plans=n_plans, flagged=flagged, flagged_plans=len(flagged), skipped_plans=n_skipped,
+        plans=n_plans, flagged=flagged, flagged_tries=len(flagged),
+        flagged_plans=len({(f["trial"], f["rollout"], f["chunk"]) for f in flagged}), skipped_plans=n_skipped,
         seconds=dict(total_this_run=round(seconds, 1), **{k: round(v, 1) for k, v in timers.items()}),
         settings=dict(backend=backend, jax_backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
                       camera_size=list(cam), model_size=[policy.cfg.width, policy.cfg.height],
@@ -1103,7 +1104,8 @@ def print_results(res: dict, out) -> None:
         ref = f"  [paper: {pp['successes']} / {pp['trials']} = {pp['success_rate']:.3f}]" if pp else ""
         extra = "".join(f", {k[5:]} {v:.3g}" for k, v in res.items() if k.startswith("mean_"))
         print(head + f"success {res['successes']} / {res['trials']} = {res['success_rate']:.3f}{extra}" + ref)
-    print(f"[evaluate] plans: {res['plans']}, flagged {res['flagged_plans']} (skipped {res['skipped_plans']}); "
+    print(f"[evaluate] plans: {res['plans']}, flagged {res['flagged_plans']} ({res['flagged_tries']} flagged samples, "
+          f"re-samples included), skipped {res['skipped_plans']}; "
           f"{res['seconds']['total_this_run']:.0f} s this run")
     print(f"[evaluate] results: {out / 'results.json'}; figures: {out / 'figures'}; videos: {out / 'videos'}")
 

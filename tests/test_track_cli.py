@@ -6,6 +6,7 @@ against its known poses, in camera 1 and in the robot base, is
 ``tests/policy/test_dreamitate.py::test_track_cli_recovers_known_poses``: it shares that
 video with the policy's known-good-video test.)"""
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -124,6 +125,20 @@ def test_demo_names_a_missing_checkpoint(tmp_path, capsys):
     rc = cli.main(["demo", "--checkpoint", str(tmp_path / "push_shape_small"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "push_shape_small is missing" in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_uses_the_shipped_model_and_oracle_takes_none(tmp_path, capsys):
+    """With no ``push_shape_small`` in the repository the demo's model is the shipped
+    ``push_shape_small_wip`` (a real model pack); ``--oracle`` with a checkpoint is refused."""
+    from dreamitate_jax import demo
+
+    ck = demo.default_checkpoint()
+    repo = Path(cli.__file__).resolve().parents[1]
+    want = "push_shape_small" if (repo / demo.DEFAULT_CHECKPOINT).is_dir() else "push_shape_small_wip"
+    assert ck.name == want and (ck / "pipeline.json").is_file()
+    rc = cli.main(["demo", "--oracle", "--checkpoint", str(ck), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--oracle runs without a model" in err
 
 
 def test_tool_rgb_takes_one_colour_or_several():

@@ -49,7 +49,7 @@ from ..camera import StereoRig
 __all__ = ["PolicyConfig", "StereoObs", "ActionPlan", "PlanCheck", "DreamitatePolicy", "make_generate_fn",
            "make_track_fn", "default_track_config", "tool_rgb", "unwrap_symmetry", "symmetry_rotations",
            "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation",
-           "plan_tool_trajectory", "make_tools_track_fn", "reject_outliers"]
+           "plan_tool_trajectory", "make_tools_track_fn", "reject_outliers", "padded_rows"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -487,6 +487,11 @@ class DreamitatePolicy:
     cfg: PolicyConfig
     generate_fn: Callable
     track_fn: Callable
+    # Pad every generation call to ``cfg.max_batch`` clips (repeating the last), so that one
+    # compiled program serves all batch sizes: re-sampling a few flagged plans would otherwise
+    # compile the sampler anew for each new count (~60 s each on an H100, where the 16 clips cost
+    # ~1 s). None: pad on accelerators, not on a CPU, where each padded clip costs as much as a real one.
+    pad_batches: Optional[bool] = None
 
     @classmethod
     def from_checkpoint(cls, path, tool: str = "pusher", track_config=None, **overrides) -> "DreamitatePolicy":
@@ -531,10 +536,12 @@ class DreamitatePolicy:
         """Model-resolution images ``(B, h, w, 3)`` and keys ``(B, 2)`` -> videos ``(B, T, h, w, 3)`` uint8
         (in chunks of ``cfg.max_batch``)."""
         out = []
-        B = len(images1)
-        for s in range(0, B, self.cfg.max_batch):
-            e = min(B, s + self.cfg.max_batch)
-            v = np.asarray(self.generate_fn(images1[s:e], images2[s:e], keys[s:e]))
+        B, mb = len(images1), self.cfg.max_batch
+        pad = self.pad_batches if self.pad_batches is not None else jax.default_backend() != "cpu"
+        for s in range(0, B, mb):
+            e = min(B, s + mb)
+            rows = padded_rows(s, e, mb if pad else e - s)
+            v = np.asarray(self.generate_fn(images1[rows], images2[rows], keys[rows]))[: e - s]
             exp = (e - s, self.cfg.num_frames, self.cfg.height, self.cfg.width, 3)
             if v.shape != exp or v.dtype != np.uint8:
                 raise ValueError(f"generate_fn: expected {exp} uint8 videos, got {v.shape} {v.dtype}")
@@ -595,6 +602,15 @@ class DreamitatePolicy:
     def act(self, stereo_obs: StereoObs, key, samples: Optional[int] = None) -> ActionPlan:
         """``samples`` (default ``cfg.samples``) plans for one observation (see the module doc)."""
         return self.act_many([stereo_obs], np.asarray(key)[None], samples)[0]
+
+
+def padded_rows(start: int, stop: int, size: int) -> np.ndarray:
+    """Row indices ``start .. stop - 1`` padded to ``size`` rows by repeating the last one (a
+    batch of fixed shape whose first ``stop - start`` outputs are the real ones)."""
+    n = stop - start
+    if n < 1 or size < n:
+        raise ValueError(f"padded_rows: {n} rows do not fit a batch of {size}")
+    return np.concatenate([np.arange(start, stop), np.full(size - n, stop - 1)])
 
 
 def tool_rgb(tool: str) -> tuple:

@@ -69,7 +69,7 @@ UP_PLAIN = "UpBlockSpatioTemporal"
 _DOWN_TYPES = (DOWN_CROSS, DOWN_PLAIN)
 _UP_TYPES = (UP_CROSS, UP_PLAIN)
 _TEMPORAL_CONTEXT_MODES = ("first_frame", "per_frame")
-_ATTENTION_IMPLS = (None, "auto", "xla", "cudnn")
+_ATTENTION_IMPLS = (None, "auto", "xla", "cudnn", "mgpu")
 
 
 # ---------------------------------------------------------------------------------------
@@ -104,7 +104,9 @@ class UNetConfig:
         ``nn.remat`` (recompute activations in the backward pass; for training).
       attention_impl: passed to ``jax.nn.dot_product_attention``; None / "auto" picks
         "cudnn" on GPU for bf16/fp16 with a supported head dim (falling back to "xla" if
-        cuDNN refuses the shape) and "xla" elsewhere (jax's own None means XLA).
+        cuDNN refuses the shape) and "xla" elsewhere (jax's own None means XLA). "mgpu"
+        (experimental, inference only): jax's Mosaic GPU flash-attention kernel for Hopper
+        where :func:`mgpu_attention_blocks` admits the shapes, "auto" elsewhere.
       fast_norm: GroupNorm variance as E[x^2] - E[x]^2 in one pass over x (fp32; flax's
         ``use_fast_variance``) instead of the two-pass E[(x - mean)^2].
       temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
@@ -385,10 +387,47 @@ FUSED_QKV = False
 CUDNN_MIN_KV_LEN = 64
 
 
+# "mgpu" attention (experimental, for benchmarks/unet_step.py's variant "mgpu_attn"; not yet
+# measured on a GPU, inference only): jax's Mosaic GPU flash-attention kernel for Hopper
+# (``jax.experimental.pallas.ops.gpu.attention_mgpu``, FA3-style: TMA loads, wgmma, two compute
+# warpgroups). Session 34's profile put cuDNN's flash attention at 15.8 ms of the SVD step, ~330
+# TFLOP/s for the 5.3 TFLOP of its spatial self-attention (head dim 64). Its blocks: queries by
+# MGPU_BLOCK_Q per warpgroup, keys by 128 where they divide, else 64.
+MGPU_BLOCK_Q = 64
+MGPU_MAX_CONCURRENT_STEPS = 2
+
+
+def mgpu_attention_blocks(q_len: int, kv_len: int, head_dim: int, dtype) -> tuple | None:
+    """(block_q, block_kv) of the Mosaic GPU kernel for these shapes, or None where it does not
+    apply: bf16 / fp16, head dim a multiple of 64 up to 128, queries a multiple of two query
+    blocks, keys of a key block (SVD at 768x448: the 5,376-token level, which holds ~88% of the
+    spatial attention's FLOPs; 1,344 is 10.5 pairs of query blocks)."""
+    if jnp.dtype(dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+        return None
+    if head_dim % 64 or head_dim > 128 or q_len % (2 * MGPU_BLOCK_Q):
+        return None
+    block_kv = next((b for b in (128, 64) if kv_len % b == 0), None)
+    return None if block_kv is None else (MGPU_BLOCK_Q, block_kv)
+
+
+def _mgpu_attention(q4, k4, v4, blocks):
+    """(N, S, H, D) attention through the Mosaic GPU kernel (which does not scale the logits)."""
+    from jax.experimental.pallas.ops.gpu import attention_mgpu
+
+    cfg = attention_mgpu.TuningConfig(block_q=blocks[0], block_kv=blocks[1],
+                                      max_concurrent_steps=MGPU_MAX_CONCURRENT_STEPS)
+    scale = jnp.asarray(1.0 / np.sqrt(q4.shape[-1]), q4.dtype)
+    return attention_mgpu.attention(q4 * scale, k4, v4, cfg)
+
+
 def _resolve_attention_impl(impl: str | None, dtype, head_dim: int, kv_len: int = 1 << 30,
                             q_len: int = 1 << 30) -> str:
     if impl in ("xla", "cudnn"):
         return impl
+    if impl == "mgpu":
+        if jax.default_backend() == "gpu" and mgpu_attention_blocks(q_len, kv_len, head_dim, dtype):
+            return "mgpu"
+        impl = "auto"  # the other shapes (and any CPU) as "auto"
     # None / "auto": cuDNN flash attention where it applies, else XLA. (jax's own
     # implementation=None currently always means XLA.) Odd lengths go to XLA: cuDNN's training
     # path refuses them ("Unsupported sequence length Q 25, KV 25", jax 0.11.2), and under
@@ -619,7 +658,11 @@ class Attention(nn.Module):
             v4 = v.reshape(n, Sk, self.heads, self.dim_head)
             impl = _resolve_attention_impl(self.impl, self.dtype, self.dim_head, Sk, Sq)
             try:
-                o = jax.nn.dot_product_attention(q4, k4, v4, implementation=impl)
+                if impl == "mgpu":
+                    o = _mgpu_attention(q4.astype(self.dtype), k4.astype(self.dtype), v4.astype(self.dtype),
+                                        mgpu_attention_blocks(Sq, Sk, self.dim_head, self.dtype))
+                else:
+                    o = jax.nn.dot_product_attention(q4, k4, v4, implementation=impl)
             except NotImplementedError:
                 if self.impl == "cudnn":  # asked for explicitly: let it fail loudly
                     raise

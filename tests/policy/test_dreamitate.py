@@ -190,6 +190,41 @@ def test_policy_config_validation():
         dp.PolicyConfig(min_valid=13)
 
 
+
+def test_generate_pads_to_one_batch_shape():
+    """Padded, every call to ``generate_fn`` has ``max_batch`` rows and each clip still comes
+    back in its place (a clip here encodes its key); unpadded, the last call is short."""
+    W, H, T = 16, 8, 25
+    shapes = []
+
+    def generate_fn(im1, im2, keys):
+        shapes.append(len(keys))
+        v = np.zeros((len(keys), T, H, W, 3), np.uint8)
+        v[:, :, 0, 0, 0] = np.asarray(keys)[:, 1, None] % 251
+        v[:, :, 0, 0, 1] = im1[:, 0, 0, 0, None]
+        return v
+
+    B = 6
+    im = np.zeros((B, H, W, 3), np.uint8)
+    im[:, 0, 0, 0] = np.arange(B) * 10
+    keys = np.stack([np.array([0, 100 + i], np.uint32) for i in range(B)])
+    cfg = dp.PolicyConfig(width=W, height=H, max_batch=4)
+    for pad, want in ((True, [4, 4]), (False, [4, 2])):
+        shapes.clear()
+        v = dp.DreamitatePolicy(cfg, generate_fn, None, pad_batches=pad).generate(im, im, keys)
+        assert shapes == want
+        assert v.shape == (B, T, H, W, 3)
+        np.testing.assert_array_equal(v[:, 0, 0, 0, 0], (100 + np.arange(B)) % 251)
+        np.testing.assert_array_equal(v[:, 0, 0, 0, 1], np.arange(B) * 10)
+    np.testing.assert_array_equal(dp.padded_rows(4, 6, 4), [4, 5, 5, 5])
+    np.testing.assert_array_equal(dp.padded_rows(0, 3, 3), [0, 1, 2])
+    with pytest.raises(ValueError, match="do not fit"):
+        dp.padded_rows(0, 5, 4)
+    # the default: padding on accelerators only (this suite runs on a CPU)
+    shapes.clear()
+    dp.DreamitatePolicy(cfg, generate_fn, None).generate(im, im, keys)
+    assert shapes == ([4, 2] if jax.default_backend() == "cpu" else [4, 4])
+
 # the tracker settings of the known-good-video tests (those of the policy at 192x112)
 TRACK = dp.default_track_config(192, 112, "pusher")
 

@@ -41,7 +41,8 @@ def test_end_to_end_random_model_is_flagged_not_executed(tmp_path):
     ecfg = ev.EvalConfig(trials=1, samples=1, chunks=1, resample=1, backend="c", figures=1, videos=1,
                          progress=False)
     res = ev.evaluate(policy, ecfg, tmp_path, log=lambda *a: None)
-    assert res["plans"] == 1 and res["skipped_plans"] == 1 and res["flagged_plans"] == 2  # first try + resample
+    assert res["plans"] == 1 and res["skipped_plans"] == 1 and res["flagged_plans"] == 1
+    assert res["flagged_tries"] == 2  # first try + resample
     assert all("tracking" in f["reason"] or "jump" in f["reason"] or "table" in f["reason"] for f in res["flagged"])
     trial = res["per_trial"][0]
     sc = ps.make_scene(scene_key(ev.trial_seed(0, 0)), "test", rig=StereoRig.paper_default().crop_resize(2 * W, 2 * H))

@@ -315,3 +315,37 @@ def test_auto_attention_routes_what_cudnn_training_refuses_to_xla(monkeypatch):
     assert U._resolve_attention_impl("cudnn", jnp.bfloat16, 64, 25, 25) == "cudnn"  # asked for: as asked
     monkeypatch.setattr(U, "CUDNN_MIN_KV_LEN", 0)
     assert pick(14, 14) == "cudnn" and pick(25, 25) == "xla"
+
+
+def test_mgpu_attention_takes_the_shapes_its_kernel_does(monkeypatch):
+    """"mgpu" (the Mosaic GPU flash-attention kernel, a benchmark option) is picked on a GPU for
+    the full SVD step's top spatial level only (5,376 tokens; bf16, head dim 64; queries in pairs
+    of 64-blocks, keys by 128 where they divide, else 64), "auto" for the rest; on a CPU it is
+    "auto" throughout, so a UNet built with it gives the default's output exactly."""
+    from dreamitate_jax.video import unet as U
+
+    bf = jnp.bfloat16
+    assert U.mgpu_attention_blocks(5376, 5376, 64, bf) == (64, 128)
+    assert U.mgpu_attention_blocks(1344, 1344, 64, bf) is None  # 10.5 pairs of query blocks
+    assert U.mgpu_attention_blocks(1408, 1344, 64, bf) == (64, 64)
+    assert U.mgpu_attention_blocks(336, 336, 64, bf) is None  # 336 = 2.6 x 128
+    assert U.mgpu_attention_blocks(5376, 5376, 64, jnp.float32) is None
+    assert U.mgpu_attention_blocks(5376, 5376, 80, bf) is None
+    assert U.mgpu_attention_blocks(5376, 5376, 256, bf) is None
+    assert U.mgpu_attention_blocks(5376, 100, 64, bf) is None
+    pick = functools.partial(U._resolve_attention_impl, "mgpu", bf, 64)
+    assert pick(84, 84) == "xla"  # CPU: "auto"
+    monkeypatch.setattr(U.jax, "default_backend", lambda: "gpu")
+    assert pick(5376, 5376) == "mgpu" and pick(1344, 1344) == "cudnn"
+    assert pick(336, 336) == "cudnn" and pick(25, 25) == "xla"  # as "auto"
+    monkeypatch.undo()
+
+    cfg = UNetConfig.tiny()
+    x, ts, ctx, ids = _inputs(np.random.default_rng(3), B=1, T=3, H=8, W=8, L=3, D=cfg.cross_attention_dim,
+                              per_frame=False)
+    args = (jnp.asarray(x.transpose(0, 1, 3, 4, 2)), jnp.asarray(ts), jnp.asarray(ctx), jnp.asarray(ids))
+    m = SpatioTemporalUNet(cfg)
+    p = m.init(jax.random.PRNGKey(0), *args)["params"]
+    want = m.apply({"params": p}, *args)
+    got = SpatioTemporalUNet(dataclasses.replace(cfg, attention_impl="mgpu")).apply({"params": p}, *args)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
