@@ -108,7 +108,9 @@ def run_oracle_demo(out_dir: str, seed: int, trials: int, progress: bool = True,
         ecfg = ev.EvalConfig(task="push_shape", split="test", trials=1, seed=s, samples=1, chunks=1,
                              resample=0, backend="c", camera_size=(width, height), target_overlay=False,
                              figures=1, videos=1, progress=progress)
-        res = ev.evaluate(policy, ecfg, out / f"seed_{s}", checkpoint="oracle:demonstrator")
+        # no checkpoint: the trials' fingerprint is that of the scene, the loop and the policy
+        # (the harness digests a checkpoint's files, and an oracle has none)
+        res = ev.evaluate(policy, ecfg, out / f"seed_{s}", checkpoint=None)
         t = res["per_trial"][0]
         print(f"  seed {s} ({t['shape']}; the demonstrator itself reached IoU {demo.metrics['iou']:.3f}): robot IoU "
               f"{t['start_iou']:.3f} -> {t['iou']:.3f}, rotation error {t['rot_err_deg']:.1f} deg"

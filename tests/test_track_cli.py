@@ -141,6 +141,37 @@ def test_demo_uses_the_shipped_model_and_oracle_takes_none(tmp_path, capsys):
     assert rc == 2 and "--oracle runs without a model" in err
 
 
+def test_oracle_demo_runs_the_harness(tmp_path, monkeypatch, capsys):
+    """``dreamitate demo --oracle`` end to end through the harness, with the demonstrator's clip
+    and the tracker replaced by stand-ins (a black dream that tracks nowhere): each scene's plan
+    is flagged, not executed, and the demo still writes its trials and prints them. (Session 45:
+    the harness's content digest of the checkpoint refused the demo's "oracle:" label, so the
+    oracle demo stopped at its first scene.)"""
+    from dreamitate_jax.policy import dreamitate as dp
+    from dreamitate_jax.policy import oracle
+    from dreamitate_jax.tracking.track import TrackResult
+
+    class _Demo:
+        metrics = {"iou": 1.0}
+
+    monkeypatch.setattr(oracle, "demonstration_clip",
+                        lambda seed, w, h, **k: (np.zeros((25, h, w, 3), np.uint8), np.tile(np.eye(4), (12, 1, 1)),
+                                                 _Demo()))
+
+    def lost(f1, f2, rig, bg1, bg2):
+        n = len(f1)
+        T = np.tile(np.eye(4), (n, 1, 1))
+        return TrackResult(T, T, T, T, np.zeros(n), np.zeros((n, 2)), np.zeros((n, 2), bool), np.zeros(n, bool))
+
+    monkeypatch.setattr(dp, "make_track_fn", lambda *a, **k: lost)
+    rc = cli.main(["demo", "--oracle", "--trials", "1", "--out", str(tmp_path / "o")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "ORACLE DREAMS" in out and "flagged: tracking" in out, out
+    rec = json.loads((tmp_path / "o" / "seed_0" / "trials" / "trial_00000.json").read_text())
+    assert rec["rollouts"][0]["chunks"][0]["usable"] is False
+
+
 def test_tool_rgb_takes_one_colour_or_several():
     """``--tool-rgb``: one R,G,B colour, or a tool's colours separated by ``;`` (its own first:
     the two-tone scooper's green, then its lining's blue, as the policy gives them); malformed

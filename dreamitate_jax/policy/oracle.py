@@ -17,18 +17,19 @@ __all__ = ["demonstration_clip", "oracle_generate_fn"]
 
 
 def demonstration_clip(scene_seed: int, width: int, height: int, split: str = "test", task: str = "push_shape",
-                       hand: bool = False):
+                       hand: bool = False, scene=None):
     """The demonstrator on the scene of ``scene_seed`` / ``split``, rendered by MuJoCo at the
     task's clip rate (6 fps push-shape / rotation, 5 fps scooping / sweeping) at ``width x
     height`` and packed (frame 0 = camera-1 empty scene, 12 camera-1 frames, 12 camera-2 frames;
     a 12-frame recording -- 2 s at 6 fps -- repeats its last frame, as the clip pipeline pads it).
     Returns ``(video (25, H, W, 3) uint8, T_world_tool (12, 4, 4) -- (12, K, 4, 4) for K tools --,
-    DemoResult)``."""
+    DemoResult)``. ``scene``: demonstrate on this scene (built with the ``width x height`` rig)
+    instead of the one of ``scene_seed`` (:func:`dreamitate_jax.sim.demonstrator.run_demonstration`)."""
     from ..data.clips import N_VIEW_FRAMES, task_spec
     from ..sim import demonstrator as dm
     from ..sim import render
 
-    rig = StereoRig.paper_default().crop_resize(width, height)
+    rig = StereoRig.paper_default().crop_resize(width, height) if scene is None else scene.rig
     state, v1, v2 = {}, [], []
 
     def hook(m):
@@ -41,7 +42,7 @@ def demonstration_clip(scene_seed: int, width: int, height: int, split: str = "t
     fps = float(task_spec(task).fps)
     try:
         res = dm.run_demonstration(task, scene_seed, split, rig=rig, cfg=dm.DemoConfig(fps=fps, hand=hand),
-                                   on_frame=on_frame, model_hook=hook)
+                                   on_frame=on_frame, model_hook=hook, scene=scene)
     finally:
         if "r" in state:
             state["r"].close()

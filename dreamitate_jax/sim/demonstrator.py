@@ -1218,8 +1218,11 @@ def demo_model(task: str, scene: scenes.Scene, hand: bool = True) -> mujoco.MjMo
 def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig | None = None,
                       cfg: DemoConfig = DemoConfig(),
                       on_frame: Callable[[mujoco.MjModel, mujoco.MjData, int], None] | None = None,
-                      model_hook: Callable[[mujoco.MjModel], None] | None = None) -> DemoResult:
-    """Simulate one human-like demonstration of ``task`` on the scene of ``seed`` / ``split``.
+                      model_hook: Callable[[mujoco.MjModel], None] | None = None,
+                      scene: scenes.Scene | None = None) -> DemoResult:
+    """Simulate one human-like demonstration of ``task`` on the scene of ``seed`` / ``split``
+    (or on ``scene``, built by the caller -- e.g. with its target moved --, with ``seed`` still
+    seeding the demonstrator's own noise).
 
     ``rig``: the cameras (default paper rig; pass ``StereoRig.paper_default().crop_resize(w, h)``
     for small videos). ``model_hook(model)`` is called once on the compiled model (the
@@ -1229,7 +1232,10 @@ def run_demonstration(task: str, seed: int, split: str = "train", rig: StereoRig
     (rotation: K = 2, left then right, the order of ``scene.arms``)."""
     task = task.replace("-", "_")
     spec = task_spec(task)
-    scene = _make_scene(task, seed, split, rig)
+    if scene is None:
+        scene = _make_scene(task, seed, split, rig)
+    elif scene.task != task:
+        raise ValueError(f"run_demonstration: a {scene.task} scene given for task {task}")
     rig = scene.rig
     m = demo_model(task, scene, hand=cfg.hand)
     if model_hook is not None:

@@ -218,6 +218,39 @@ def test_push_shape_demonstration_succeeds(seed):
     _check_smooth_and_in_clip("push_shape", res)
 
 
+def test_push_shape_demonstration_on_a_given_scene_pushes_to_its_target():
+    """``run_demonstration(scene=...)`` demonstrates on the caller's scene: seed 1's scene with
+    its target moved to another reachable pose (the goal baseline's wrong target) ends at the new
+    target, which the result's metrics score; a scene of another task is refused."""
+    import dataclasses
+
+    seed = 1
+    sc = ps.make_scene(dm.scene_key(seed), "train")
+    start, target = np.asarray(sc.meta["start"]), np.asarray(sc.meta["target"])
+    rng = np.random.default_rng(3)
+    for _ in range(64):
+        new = ps._draw_target(rng, start)
+        if np.linalg.norm(new[:2] - target[:2]) > 0.05 and ps.target_reachable(sc.meta["shape"], start, new):
+            break
+    else:
+        pytest.fail("no reachable target 5 cm from the scene's own")
+    moved = dataclasses.replace(sc, meta=dict(sc.meta, target=new))
+    last = {}
+
+    def on_frame(m, d, i):
+        adr = m.jnt_qposadr[m.joint("shape_free").id]
+        last["xy"] = d.qpos[adr:adr + 2].copy()
+
+    res = dm.run_demonstration("push_shape", seed, "train", scene=moved, on_frame=on_frame)
+    assert np.allclose(res.scene.meta["target"], new)
+    assert res.success and res.metrics["pos_err_m"] < 0.006, res.metrics
+    # independent of the demonstrator's metric: MuJoCo's last recorded shape position
+    assert np.linalg.norm(last["xy"] - new[:2]) < 0.01
+    assert np.linalg.norm(last["xy"] - target[:2]) > 0.04
+    with pytest.raises(ValueError, match="sweeping"):
+        dm.run_demonstration("push_shape", seed, "train", scene=dataclasses.replace(sc, task="sweeping"))
+
+
 def _max_turn_per_frame_deg(res):
     T = res.T_world_tool[1:]
     R = np.einsum("tji,tjk->tik", T[:-1, :3, :3], T[1:, :3, :3])
