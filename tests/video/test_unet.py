@@ -321,7 +321,7 @@ def test_mgpu_attention_takes_the_shapes_its_kernel_does(monkeypatch):
     """"mgpu" (the Mosaic GPU flash-attention kernel, a benchmark option) is picked on a GPU for
     the full SVD step's top spatial level only (5,376 tokens; bf16, head dim 64; queries in pairs
     of 64-blocks, keys by 128 where they divide, else 64), "auto" for the rest; on a CPU it is
-    "auto" throughout, so a UNet built with it gives the default's output exactly."""
+    "auto" throughout, so an attention layer built with it gives the default's output exactly."""
     from dreamitate_jax.video import unet as U
 
     bf = jnp.bfloat16
@@ -340,12 +340,11 @@ def test_mgpu_attention_takes_the_shapes_its_kernel_does(monkeypatch):
     assert pick(336, 336) == "cudnn" and pick(25, 25) == "xla"  # as "auto"
     monkeypatch.undo()
 
-    cfg = UNetConfig.tiny()
-    x, ts, ctx, ids = _inputs(np.random.default_rng(3), B=1, T=3, H=8, W=8, L=3, D=cfg.cross_attention_dim,
-                              per_frame=False)
-    args = (jnp.asarray(x.transpose(0, 1, 3, 4, 2)), jnp.asarray(ts), jnp.asarray(ctx), jnp.asarray(ids))
-    m = SpatioTemporalUNet(cfg)
-    p = m.init(jax.random.PRNGKey(0), *args)["params"]
-    want = m.apply({"params": p}, *args)
-    got = SpatioTemporalUNet(dataclasses.replace(cfg, attention_impl="mgpu")).apply({"params": p}, *args)
+    x = jnp.asarray(np.random.default_rng(3).standard_normal((2, 128, 64)), jnp.float32)
+    a = U.Attention(heads=2, dim_head=32)
+    p = a.init(jax.random.PRNGKey(0), x)["params"]
+    want = a.apply({"params": p}, x)
+    got = U.Attention(heads=2, dim_head=32, impl="mgpu").apply({"params": p}, x)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(ValueError, match="attention_impl"):
+        UNetConfig.tiny(attention_impl="flash")
