@@ -18,7 +18,8 @@ from a P7 run's trial files: ``--model-trials DIR`` (e.g.
         --model-trials experiments/runs/p7_small_wip_2026-12-25/trials
 
 Trials are finished and kept one at a time (``dreamitate evaluate``'s trial files), so a stopped
-run resumes.
+run resumes. ``--report DIR...`` prints the runs side by side with the goal-direction statistics
+(:func:`goal_direction`: does the push move the shape towards the target at all?).
 """
 from __future__ import annotations
 
@@ -104,6 +105,52 @@ def model_first_chunk(trial_dir: Path, n: int) -> dict:
     return out
 
 
+def goal_direction(trial_dir: Path, n: int, chunk: int = 0) -> dict:
+    """Where the first ``chunk + 1`` chunks moved each rollout's shape, against the goal: the
+    cosine between the shape's displacement and the start-to-target direction (rollouts that moved
+    it more than 1 cm), and the progress along that direction as a fraction of the distance (all
+    rollouts). A goal-blind pusher has a mean cosine near 0."""
+    cos, prog, moved, total = [], [], 0, 0
+    for i in range(n):
+        p = trial_dir / f"trial_{i:05d}.json"
+        if not p.is_file():
+            continue
+        rec = json.loads(p.read_text())
+        s, g = np.asarray(rec["meta"]["start"][:2], float), np.asarray(rec["meta"]["target"][:2], float)
+        u = (g - s) / np.linalg.norm(g - s)
+        for ro in rec["rollouts"]:
+            d = np.asarray(ro["chunks"][min(chunk, len(ro["chunks"]) - 1)]["pose"][:2], float) - s
+            total += 1
+            prog.append(float(d @ u / np.linalg.norm(g - s)))
+            if np.linalg.norm(d) > 0.01:
+                moved += 1
+                cos.append(float(d @ u / np.linalg.norm(d)))
+    cos = np.asarray(cos)
+    return dict(rollouts=total, moved=moved, mean_cos=float(cos.mean()) if moved else float("nan"),
+                median_cos=float(np.median(cos)) if moved else float("nan"),
+                frac_within_45deg=float(np.mean(cos > np.cos(np.pi / 4))) if moved else float("nan"),
+                median_progress=float(np.median(prog)) if prog else float("nan"))
+
+
+def report(folders, model_trials, n: int) -> None:
+    """One line per run folder (and the model's first chunk): best-of-rollouts mIoU and the
+    goal-direction statistics of :func:`goal_direction`."""
+    rows = []
+    if model_trials:
+        m = model_first_chunk(Path(model_trials), n)
+        rows.append((f"model {model_trials} (first chunk)", float(np.mean([v["iou"] for v in m.values()])),
+                     len(m), goal_direction(Path(model_trials), n)))
+    for f in folders:
+        recs = [json.loads(p.read_text()) for p in sorted((Path(f) / "trials").glob("trial_*.json"))]
+        recs = [r for r in recs if r["trial"] < n]
+        rows.append((str(f), float(np.mean([r["iou"] for r in recs])), len(recs),
+                     goal_direction(Path(f) / "trials", n)))
+    for name, miou, k, gd in rows:
+        print(f"{name}: {k} scenes, mIoU {miou:.3f}; moved {gd['moved']}/{gd['rollouts']} rollouts; cosine to the goal "
+              f"mean {gd['mean_cos']:.2f}, median {gd['median_cos']:.2f}, within 45 deg {gd['frac_within_45deg']:.2f}; "
+              f"progress median {gd['median_progress']:.2f}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=32)
@@ -114,9 +161,16 @@ def main(argv=None) -> int:
     ap.add_argument("--camera-size", default="384x224", help="observation size (P7's)")
     ap.add_argument("--size", default="192x112", help="dream / model size")
     ap.add_argument("--block", type=int, default=4)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", default=None, help="the run's folder (required unless --report)")
     ap.add_argument("--model-trials", default=None, help="a P7 run's trials folder: its first-chunk score beside")
+    ap.add_argument("--report", nargs="*", default=None, metavar="DIR",
+                    help="no run: the table of these finished runs' folders (and --model-trials)")
     args = ap.parse_args(argv)
+    if args.report is not None:
+        report(args.report, args.model_trials, args.trials)
+        return 0
+    if args.out is None:
+        ap.error("--out is required")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
 
     from dreamitate_jax import evaluate as ev
