@@ -3,7 +3,8 @@
 With the shipped small model (``assets/checkpoints/push_shape_small`` when a better model is
 put there, else the work-in-progress ``push_shape_small_wip``: 192x112, trained on our simulated
 human-like demonstrations; on the 32 test scenes of P7 it reaches an mIoU of 0.397 against the
-paper's 0.731, experiments/RESULTS.md) it runs the evaluation harness
+paper's 0.731, no better than competent pushes to wrong targets, experiments/RESULTS.md) it runs
+the evaluation harness
 (:mod:`dreamitate_jax.evaluate`) on ``--trials`` test scenes (unseen shapes: digits and
 polygons): render the stereo pair without the robot, generate stereo videos of the tool doing
 the task, track the tool in both views and fuse them, execute the trajectory with the
@@ -55,9 +56,9 @@ def run_demo(out_dir: str = "out/demo", seed: int = 0, checkpoint: str | None = 
     print(f"[demo] model {policy.cfg.width}x{policy.cfg.height}, {policy.cfg.num_steps} sampler steps, "
           f"trained steps: {info.get('train_steps', '?')}")
     if ck.name == WIP_CHECKPOINT.name:
-        print(f"[demo] {ck.name} is a work-in-progress model: it pushes the shapes towards their targets but "
-              "reaches about half of the paper's mIoU (its README.md, experiments/RESULTS.md); "
-              "`dreamitate demo --oracle` runs the loop on oracle dreams")
+        print(f"[demo] {ck.name} is a work-in-progress model: its pushes point at the goal more often than "
+              "chance, but its push-shape score is not yet better than goal-blind pushes' (its README.md, "
+              "experiments/RESULTS.md); `dreamitate demo --oracle` runs the loop on oracle dreams")
     cfg = EvalConfig(task="push_shape", split="test", trials=trials, seed=seed, samples=samples, chunks=chunks,
                      resample=1, backend="auto", target_overlay=_overlay_setting("auto", info), block=trials,
                      figures=trials, videos=1, progress=progress)
