@@ -54,7 +54,7 @@ def run_demo(out_dir: str = "out/demo", seed: int = 0, checkpoint: str | None = 
     print(f"[demo] loading {ck}")
     policy, info = load_policy(str(ck), "push_shape", steps=steps)
     print(f"[demo] model {policy.cfg.width}x{policy.cfg.height}, {policy.cfg.num_steps} sampler steps, "
-          f"trained steps: {info.get('train_steps', '?')}")
+          f"steps of its last training run: {info.get('train_steps', '?')} (pipeline.json's train_steps)")
     if ck.name == WIP_CHECKPOINT.name:
         print(f"[demo] {ck.name} is a work-in-progress model: its pushes point at the goal more often than "
               "chance, but its push-shape score is not yet better than goal-blind pushes' (its README.md, "

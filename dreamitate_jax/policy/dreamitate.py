@@ -49,7 +49,7 @@ from ..camera import StereoRig
 __all__ = ["PolicyConfig", "StereoObs", "ActionPlan", "PlanCheck", "DreamitatePolicy", "make_generate_fn",
            "make_track_fn", "default_track_config", "tool_rgb", "unwrap_symmetry", "symmetry_rotations",
            "TOOL_SYMMETRIES", "unpack_stereo", "camera_to_world", "check_plan", "fill_invalid", "prepare_observation",
-           "plan_tool_trajectory", "make_tools_track_fn", "reject_outliers", "padded_rows"]
+           "plan_tool_trajectory", "make_tools_track_fn", "reject_outliers", "padded_rows", "batch_bucket"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -487,10 +487,12 @@ class DreamitatePolicy:
     cfg: PolicyConfig
     generate_fn: Callable
     track_fn: Callable
-    # Pad every generation call to ``cfg.max_batch`` clips (repeating the last), so that one
-    # compiled program serves all batch sizes: re-sampling a few flagged plans would otherwise
-    # compile the sampler anew for each new count (~60 s each on an H100, where the 16 clips cost
-    # ~1 s). None: pad on accelerators, not on a CPU, where each padded clip costs as much as a real one.
+    # Pad every generation call up to a power of two clips (at most ``cfg.max_batch``; the last
+    # clip repeated), so that a few compiled programs serve all batch sizes: re-sampling the
+    # flagged plans would otherwise compile the sampler anew for each new count (~60 s each for
+    # the small model on an H100, where 16 clips take ~1 s). A power of two, not max_batch: a
+    # full-size SVD clip costs seconds and memory, so padding costs at most 2x. None: pad on
+    # accelerators, not on a CPU, where each padded clip costs as much as a real one.
     pad_batches: Optional[bool] = None
 
     @classmethod
@@ -540,7 +542,7 @@ class DreamitatePolicy:
         pad = self.pad_batches if self.pad_batches is not None else jax.default_backend() != "cpu"
         for s in range(0, B, mb):
             e = min(B, s + mb)
-            rows = padded_rows(s, e, mb if pad else e - s)
+            rows = padded_rows(s, e, batch_bucket(e - s, mb) if pad else e - s)
             v = np.asarray(self.generate_fn(images1[rows], images2[rows], keys[rows]))[: e - s]
             exp = (e - s, self.cfg.num_frames, self.cfg.height, self.cfg.width, 3)
             if v.shape != exp or v.dtype != np.uint8:
@@ -602,6 +604,13 @@ class DreamitatePolicy:
     def act(self, stereo_obs: StereoObs, key, samples: Optional[int] = None) -> ActionPlan:
         """``samples`` (default ``cfg.samples``) plans for one observation (see the module doc)."""
         return self.act_many([stereo_obs], np.asarray(key)[None], samples)[0]
+
+
+def batch_bucket(n: int, max_batch: int) -> int:
+    """The padded size of a batch of ``n``: the next power of two, at most ``max_batch``."""
+    if not 1 <= n <= max_batch:
+        raise ValueError(f"batch_bucket: {n} clips for a batch of at most {max_batch}")
+    return min(max_batch, 1 << (n - 1).bit_length())
 
 
 def padded_rows(start: int, stop: int, size: int) -> np.ndarray:

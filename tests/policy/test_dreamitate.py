@@ -191,9 +191,10 @@ def test_policy_config_validation():
 
 
 
-def test_generate_pads_to_one_batch_shape():
-    """Padded, every call to ``generate_fn`` has ``max_batch`` rows and each clip still comes
-    back in its place (a clip here encodes its key); unpadded, the last call is short."""
+def test_generate_pads_to_power_of_two_batches():
+    """Padded, every call to ``generate_fn`` has a power of two rows (at most ``max_batch``) and
+    each clip still comes back in its place (a clip here encodes its key); unpadded, the last
+    call has the remainder."""
     W, H, T = 16, 8, 25
     shapes = []
 
@@ -204,12 +205,12 @@ def test_generate_pads_to_one_batch_shape():
         v[:, :, 0, 0, 1] = im1[:, 0, 0, 0, None]
         return v
 
-    B = 6
+    B = 7
     im = np.zeros((B, H, W, 3), np.uint8)
     im[:, 0, 0, 0] = np.arange(B) * 10
     keys = np.stack([np.array([0, 100 + i], np.uint32) for i in range(B)])
     cfg = dp.PolicyConfig(width=W, height=H, max_batch=4)
-    for pad, want in ((True, [4, 4]), (False, [4, 2])):
+    for pad, want in ((True, [4, 4]), (False, [4, 3])):
         shapes.clear()
         v = dp.DreamitatePolicy(cfg, generate_fn, None, pad_batches=pad).generate(im, im, keys)
         assert shapes == want
@@ -220,10 +221,17 @@ def test_generate_pads_to_one_batch_shape():
     np.testing.assert_array_equal(dp.padded_rows(0, 3, 3), [0, 1, 2])
     with pytest.raises(ValueError, match="do not fit"):
         dp.padded_rows(0, 5, 4)
+    assert [dp.batch_bucket(n, 16) for n in (1, 2, 3, 4, 5, 9, 16)] == [1, 2, 4, 4, 8, 16, 16]
+    assert [dp.batch_bucket(n, 12) for n in (5, 9, 12)] == [8, 12, 12]
+    with pytest.raises(ValueError, match="at most"):
+        dp.batch_bucket(17, 16)
+    shapes.clear()  # two clips: a power of two already, nothing padded
+    dp.DreamitatePolicy(cfg, generate_fn, None, pad_batches=True).generate(im[:2], im[:2], keys[:2])
+    assert shapes == [2]
     # the default: padding on accelerators only (this suite runs on a CPU)
     shapes.clear()
     dp.DreamitatePolicy(cfg, generate_fn, None).generate(im, im, keys)
-    assert shapes == ([4, 2] if jax.default_backend() == "cpu" else [4, 4])
+    assert shapes == ([4, 3] if jax.default_backend() == "cpu" else [4, 4])
 
 # the tracker settings of the known-good-video tests (those of the policy at 192x112)
 TRACK = dp.default_track_config(192, 112, "pusher")
