@@ -87,16 +87,13 @@ def run_oracle_demo(out_dir: str, seed: int, trials: int, progress: bool = True,
     from . import evaluate as ev
     from .policy import dreamitate as dp
     from .policy.oracle import demonstration_clip, oracle_generate_fn
-    from .sim import tools
-    from .tracking.mesh import load_mesh
 
     t0 = time.time()
     print("[demo] Running the loop behind the generator with ORACLE DREAMS: each "
           "scene's stereo video is the human-like demonstrator's own push, rendered by MuJoCo; tracking, fusion, "
           "IK, execution and scoring are the real ones.")
     cfg = dp.PolicyConfig(width=width, height=height, samples=1)
-    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"),
-                             dp.default_track_config(width, height, "pusher"))
+    track = dp.make_tools_track_fn("pusher", (width, height))  # the model policy's own tracker
     out, done, s = Path(out_dir), 0, seed
     while done < trials and s < seed + 4 * trials:  # scenes the demonstrator can solve (some have no push plan)
         try:

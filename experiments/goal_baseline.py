@@ -110,7 +110,7 @@ def goal_direction(trial_dir: Path, n: int, chunk: int = 0) -> dict:
     cosine between the shape's displacement and the start-to-target direction (rollouts that moved
     it more than 1 cm), and the progress along that direction as a fraction of the distance (all
     rollouts). A goal-blind pusher has a mean cosine near 0."""
-    cos, prog, moved, total = [], [], 0, 0
+    cos, prog, moved, total, per_scene = [], [], 0, 0, {}
     for i in range(n):
         p = trial_dir / f"trial_{i:05d}.json"
         if not p.is_file():
@@ -118,6 +118,7 @@ def goal_direction(trial_dir: Path, n: int, chunk: int = 0) -> dict:
         rec = json.loads(p.read_text())
         s, g = np.asarray(rec["meta"]["start"][:2], float), np.asarray(rec["meta"]["target"][:2], float)
         u = (g - s) / np.linalg.norm(g - s)
+        scene_cos = []
         for ro in rec["rollouts"]:
             d = np.asarray(ro["chunks"][min(chunk, len(ro["chunks"]) - 1)]["pose"][:2], float) - s
             total += 1
@@ -125,30 +126,54 @@ def goal_direction(trial_dir: Path, n: int, chunk: int = 0) -> dict:
             if np.linalg.norm(d) > 0.01:
                 moved += 1
                 cos.append(float(d @ u / np.linalg.norm(d)))
+                scene_cos.append(cos[-1])
+        if scene_cos:
+            per_scene[i] = float(np.mean(scene_cos))
     cos = np.asarray(cos)
     return dict(rollouts=total, moved=moved, mean_cos=float(cos.mean()) if moved else float("nan"),
                 median_cos=float(np.median(cos)) if moved else float("nan"),
                 frac_within_45deg=float(np.mean(cos > np.cos(np.pi / 4))) if moved else float("nan"),
-                median_progress=float(np.median(prog)) if prog else float("nan"))
+                median_progress=float(np.median(prog)) if prog else float("nan"), per_scene_cos=per_scene)
+
+
+def paired(a: dict, b: dict, n_boot: int = 10000) -> dict:
+    """``a`` against ``b`` (per-scene values keyed by trial) over the scenes both have: how often
+    ``a`` is higher, the mean difference with a bootstrap 95% interval over scenes, and the
+    two-sided Wilcoxon signed-rank p (scipy)."""
+    from scipy.stats import wilcoxon
+
+    keys = sorted(set(a) & set(b))
+    x, y = np.array([a[k] for k in keys]), np.array([b[k] for k in keys])
+    d = x - y
+    boot = d[np.random.default_rng(0).integers(0, len(d), (n_boot, len(d)))].mean(1)
+    return dict(scenes=len(keys), higher=int((d > 0).sum()), mean_diff=float(d.mean()),
+                ci95=[float(v) for v in np.percentile(boot, [2.5, 97.5])], wilcoxon_p=float(wilcoxon(x, y).pvalue))
 
 
 def report(folders, model_trials, n: int) -> None:
     """One line per run folder (and the model's first chunk): best-of-rollouts mIoU and the
-    goal-direction statistics of :func:`goal_direction`."""
+    goal-direction statistics of :func:`goal_direction`; with the model, each folder's paired
+    comparison with it (:func:`paired`: IoU, and the per-scene mean cosine to the goal)."""
     rows = []
     if model_trials:
         m = model_first_chunk(Path(model_trials), n)
-        rows.append((f"model {model_trials} (first chunk)", float(np.mean([v["iou"] for v in m.values()])),
-                     len(m), goal_direction(Path(model_trials), n)))
+        rows.append((f"model {model_trials} (first chunk)", {i: v["iou"] for i, v in m.items()},
+                     goal_direction(Path(model_trials), n)))
     for f in folders:
         recs = [json.loads(p.read_text()) for p in sorted((Path(f) / "trials").glob("trial_*.json"))]
-        recs = [r for r in recs if r["trial"] < n]
-        rows.append((str(f), float(np.mean([r["iou"] for r in recs])), len(recs),
-                     goal_direction(Path(f) / "trials", n)))
-    for name, miou, k, gd in rows:
-        print(f"{name}: {k} scenes, mIoU {miou:.3f}; moved {gd['moved']}/{gd['rollouts']} rollouts; cosine to the goal "
-              f"mean {gd['mean_cos']:.2f}, median {gd['median_cos']:.2f}, within 45 deg {gd['frac_within_45deg']:.2f}; "
-              f"progress median {gd['median_progress']:.2f}")
+        rows.append((str(f), {r["trial"]: r["iou"] for r in recs if r["trial"] < n}, goal_direction(Path(f) / "trials", n)))
+    for name, iou, gd in rows:
+        print(f"{name}: {len(iou)} scenes, mIoU {np.mean(list(iou.values())):.3f}; moved {gd['moved']}/{gd['rollouts']} "
+              f"rollouts; cosine to the goal mean {gd['mean_cos']:.2f}, median {gd['median_cos']:.2f}, within 45 deg "
+              f"{gd['frac_within_45deg']:.2f}; progress median {gd['median_progress']:.2f}")
+    if model_trials:
+        _, m_iou, m_gd = rows[0]
+        for name, iou, gd in rows[1:]:
+            for what, a, b in (("IoU", m_iou, iou), ("per-scene mean cosine", m_gd["per_scene_cos"], gd["per_scene_cos"])):
+                c = paired(a, b)
+                print(f"  model vs {name}, {what}: higher in {c['higher']} of {c['scenes']}, mean difference "
+                      f"{c['mean_diff']:+.3f} (95% {c['ci95'][0]:+.3f} to {c['ci95'][1]:+.3f}), Wilcoxon p = "
+                      f"{c['wilcoxon_p']:.3f}")
 
 
 def main(argv=None) -> int:
@@ -175,8 +200,6 @@ def main(argv=None) -> int:
 
     from dreamitate_jax import evaluate as ev
     from dreamitate_jax.policy import dreamitate as dp
-    from dreamitate_jax.sim import tools
-    from dreamitate_jax.tracking.mesh import load_mesh
 
     W, H = (int(v) for v in args.size.split("x"))
     cam = tuple(int(v) for v in args.camera_size.split("x"))
@@ -195,9 +218,8 @@ def main(argv=None) -> int:
         return np.stack(vids)
 
     cfg = dp.PolicyConfig(width=W, height=H, samples=args.samples)
-    track = dp.make_track_fn(load_mesh(tools.tool_mesh_path("pusher"), "m"), dp.tool_rgb("pusher"),
-                             dp.default_track_config(W, H, "pusher"))
-    policy = dp.DreamitatePolicy(cfg, generate_fn, track, pad_batches=False)
+    # the model policy's own tracker (DreamitatePolicy.from_parts)
+    policy = dp.DreamitatePolicy(cfg, generate_fn, dp.make_tools_track_fn("pusher", (W, H)), pad_batches=False)
     ecfg = ev.EvalConfig(task="push_shape", split="test", trials=args.trials, seed=args.seed, samples=args.samples,
                          chunks=1, resample=args.resample, backend="c", camera_size=cam, target_overlay=True,
                          block=args.block, figures=2, videos=1, progress=False)
