@@ -241,7 +241,8 @@ def main(argv=None):
                 kw["geglu"] = "split"
             elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
                 pass
-            elif part in ("erfc_gelu", "xla_short_attn", "cudnn_short_attn", "fused_qkv"):
+            elif part in ("erfc_gelu", "xla_short_attn", "cudnn_short_attn", "fused_qkv", "mpadq") or (
+                    part.startswith(("mq", "mkv", "mcs")) and part.lstrip("mqkvcs").isdigit()):
                 pass  # module-level switches, set while this variant is traced (below)
             else:
                 raise SystemExit(f"--variants: unknown part {part!r}")
@@ -249,6 +250,17 @@ def main(argv=None):
                         m.apply({"params": p}, x, t, c, a))
         parts = v.split("+")
         saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS)
+        msaved = (unet_mod.MGPU_BLOCK_Q, unet_mod.MGPU_BLOCK_KV, unet_mod.MGPU_MAX_CONCURRENT_STEPS, unet_mod.MGPU_PAD_Q)
+        for part in parts:  # the Mosaic GPU kernel's tuning: mqN (query block), mkvN (key block),
+            # mcsN (pipelined key steps), mpadq (pad the queries, which admits the 1,344-token level)
+            if part.startswith("mq") and part[2:].isdigit():
+                unet_mod.MGPU_BLOCK_Q = int(part[2:])
+            elif part.startswith("mkv") and part[3:].isdigit():
+                unet_mod.MGPU_BLOCK_KV = int(part[3:])
+            elif part.startswith("mcs") and part[3:].isdigit():
+                unet_mod.MGPU_MAX_CONCURRENT_STEPS = int(part[3:])
+            elif part == "mpadq":
+                unet_mod.MGPU_PAD_Q = True
         for part in parts:
             if part.startswith("gb"):
                 kernels.GEGLU_BLOCKS = tuple(int(n) for n in part[2:].split("x"))
@@ -264,11 +276,13 @@ def main(argv=None):
         try:
             vc = vstep.lower(params, *xs).compile()
         except Exception as e:  # one variant failing to build must not lose the others' figures
-            print(f"ours variant {v}: failed to build: {type(e).__name__}: {str(e)[:400]}", flush=True)
+            print(f"ours variant {v}: failed to build: {type(e).__name__}: {str(e)[:2000]}", flush=True)
             variants[v] = dict(error=f"{type(e).__name__}: {str(e)[:400]}")
             continue
         finally:
             unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS = saved
+            (unet_mod.MGPU_BLOCK_Q, unet_mod.MGPU_BLOCK_KV, unet_mod.MGPU_MAX_CONCURRENT_STEPS,
+             unet_mod.MGPU_PAD_Q) = msaved
         vcs = time.perf_counter() - t0
         v_ms, v_all = _median_ms(lambda: vc(params, *xs), args.iters, args.warmup, lambda o: o.block_until_ready())
         v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))

@@ -387,37 +387,56 @@ FUSED_QKV = False
 CUDNN_MIN_KV_LEN = 64
 
 
-# "mgpu" attention (experimental, for benchmarks/unet_step.py's variant "mgpu_attn"; not yet
-# measured on a GPU, inference only): jax's Mosaic GPU flash-attention kernel for Hopper
+# "mgpu" attention (experimental, for benchmarks/unet_step.py's variant "mgpu_attn", inference
+# only): jax's Mosaic GPU flash-attention kernel for Hopper
 # (``jax.experimental.pallas.ops.gpu.attention_mgpu``, FA3-style: TMA loads, wgmma, two compute
 # warpgroups). Session 34's profile put cuDNN's flash attention at 15.8 ms of the SVD step, ~330
-# TFLOP/s for the 5.3 TFLOP of its spatial self-attention (head dim 64). Its blocks: queries by
-# MGPU_BLOCK_Q per warpgroup, keys by 128 where they divide, else 64.
+# TFLOP/s for the 5.3 TFLOP of its spatial self-attention (head dim 64). Measured 2026-12-25
+# (H200, benchmarks/attention_kernel.py): at best cuDNN's speed (2.666 against 2.652 ms at 5,376
+# tokens), and the step 1.7-2.0 ms slower with it, so it stays an option, not the default.
+# Its blocks: queries by MGPU_BLOCK_Q per warpgroup, keys by 128 where they divide, else 64.
 MGPU_BLOCK_Q = 64
+MGPU_BLOCK_KV = None  # None: 128 where it divides the keys, else 64
 MGPU_MAX_CONCURRENT_STEPS = 2
+# Pad the queries up to a multiple of two query blocks (the padded rows are computed and
+# dropped): admits the 1,344-token level (to 1,408, +4.8%). Off by default: not yet measured.
+MGPU_PAD_Q = False
 
 
 def mgpu_attention_blocks(q_len: int, kv_len: int, head_dim: int, dtype) -> tuple | None:
     """(block_q, block_kv) of the Mosaic GPU kernel for these shapes, or None where it does not
     apply: bf16 / fp16, head dim a multiple of 64 up to 128, queries a multiple of two query
-    blocks, keys of a key block (SVD at 768x448: the 5,376-token level, which holds ~88% of the
-    spatial attention's FLOPs; 1,344 is 10.5 pairs of query blocks)."""
+    blocks (any length of at least that with ``MGPU_PAD_Q``), keys of a key block (SVD at
+    768x448: the 5,376-token level, which holds ~88% of the spatial attention's FLOPs; 1,344 is
+    10.5 pairs of query blocks)."""
     if jnp.dtype(dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
         return None
-    if head_dim % 64 or head_dim > 128 or q_len % (2 * MGPU_BLOCK_Q):
+    pair = 2 * MGPU_BLOCK_Q
+    if head_dim % 64 or head_dim > 128 or (q_len % pair if not MGPU_PAD_Q else q_len < pair):
         return None
-    block_kv = next((b for b in (128, 64) if kv_len % b == 0), None)
+    kv_blocks = (MGPU_BLOCK_KV,) if MGPU_BLOCK_KV else (128, 64)
+    block_kv = next((b for b in kv_blocks if kv_len % b == 0), None)
     return None if block_kv is None else (MGPU_BLOCK_Q, block_kv)
 
 
 def _mgpu_attention(q4, k4, v4, blocks):
-    """(N, S, H, D) attention through the Mosaic GPU kernel (which does not scale the logits)."""
+    """(N, S, H, D) attention through the Mosaic GPU kernel (which does not scale the logits);
+    queries padded to a multiple of two query blocks where needed (``MGPU_PAD_Q``)."""
     from jax.experimental.pallas.ops.gpu import attention_mgpu
 
     cfg = attention_mgpu.TuningConfig(block_q=blocks[0], block_kv=blocks[1],
                                       max_concurrent_steps=MGPU_MAX_CONCURRENT_STEPS)
-    scale = jnp.asarray(1.0 / np.sqrt(q4.shape[-1]), q4.dtype)
-    return attention_mgpu.attention(q4 * scale, k4, v4, cfg)
+    dtype = q4.dtype
+    # jax 0.11.2's kernel allocates its shared-memory buffers as float16 whatever the inputs
+    # (bf16 fails to build: "src had type bfloat16 and dst had type float16"; H200, 2026-12-25),
+    # so it runs in float16: q (scaled), k and v cast, the output cast back.
+    scale = 1.0 / np.sqrt(q4.shape[-1])
+    q4, k4, v4 = (q4 * scale).astype(jnp.float16), k4.astype(jnp.float16), v4.astype(jnp.float16)
+    sq = q4.shape[1]
+    pad = -sq % (2 * blocks[0])
+    if pad:
+        q4 = jnp.pad(q4, ((0, 0), (0, pad), (0, 0), (0, 0)))
+    return attention_mgpu.attention(q4, k4, v4, cfg)[:, :sq].astype(dtype)
 
 
 def _resolve_attention_impl(impl: str | None, dtype, head_dim: int, kv_len: int = 1 << 30,

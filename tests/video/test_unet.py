@@ -333,6 +333,13 @@ def test_mgpu_attention_takes_the_shapes_its_kernel_does(monkeypatch):
     assert U.mgpu_attention_blocks(5376, 5376, 80, bf) is None
     assert U.mgpu_attention_blocks(5376, 5376, 256, bf) is None
     assert U.mgpu_attention_blocks(5376, 100, 64, bf) is None
+    with monkeypatch.context() as mp:  # the benchmark's tuning switches
+        mp.setattr(U, "MGPU_PAD_Q", True)
+        assert U.mgpu_attention_blocks(1344, 1344, 64, bf) == (64, 64)  # queries padded to 1,408
+        assert U.mgpu_attention_blocks(100, 128, 64, bf) is None  # shorter than two query blocks
+        mp.setattr(U, "MGPU_BLOCK_KV", 64)
+        mp.setattr(U, "MGPU_BLOCK_Q", 128)
+        assert U.mgpu_attention_blocks(5376, 5376, 64, bf) == (128, 64)
     pick = functools.partial(U._resolve_attention_impl, "mgpu", bf, 64)
     assert pick(84, 84) == "xla"  # CPU: "auto"
     monkeypatch.setattr(U.jax, "default_backend", lambda: "gpu")
