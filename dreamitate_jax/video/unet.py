@@ -107,8 +107,10 @@ class UNetConfig:
         cuDNN refuses the shape) and "xla" elsewhere (jax's own None means XLA). "mgpu"
         (experimental, inference only): jax's Mosaic GPU flash-attention kernel for Hopper
         where :func:`mgpu_attention_blocks` admits the shapes, "auto" elsewhere.
-      fast_norm: GroupNorm variance as E[x^2] - E[x]^2 in one pass over x (fp32; flax's
-        ``use_fast_variance``) instead of the two-pass E[(x - mean)^2].
+      fast_norm: GroupNorm statistics in one pass over x (:class:`ShiftedGroupNorm`: the
+        shifted-data variance, exact where flax's one-pass ``use_fast_variance`` cancels)
+        instead of flax's two passes. Same params. Until 2026-12-25 this was flax's
+        ``use_fast_variance`` (measured 0.8-2.8 ms faster in the full step).
       temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
         "conv2d" (default) -- as 2-D (3, 1) convolutions of the (B, T, H*W, C) view, channels
         last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
@@ -344,12 +346,42 @@ def timestep_embedding(t, dim: int, max_period: float = 10000.0):
     return emb
 
 
+class ShiftedGroupNorm(nn.Module):
+    """GroupNorm whose statistics take one pass over x, and stay exact: the mean and the
+    variance of ``x - c``, with ``c`` one element of each (sample, group) (the shifted-data
+    algorithm), so E[d^2] - E[d]^2 does not cancel catastrophically when |mean| >> std, as the
+    plain one-pass E[x^2] - E[x]^2 (flax's ``use_fast_variance``) does. The same params as
+    ``nn.GroupNorm`` (``scale``, ``bias``), fp32. x (N, ..., C); stats over all axes but N, per
+    group. The shift cancels in the output, so it carries no gradient."""
+
+    groups: int
+    eps: float
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        C = x.shape[-1]
+        if C % self.groups:
+            raise ValueError(f"GroupNorm: {C} channels do not split into {self.groups} groups")
+        scale = self.param("scale", nn.initializers.ones_init(), (C,), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros_init(), (C,), self.param_dtype)
+        xs = x.astype(jnp.float32).reshape(x.shape[0], -1, self.groups, C // self.groups)
+        d = xs - jax.lax.stop_gradient(xs[:, :1, :, :1])
+        m1 = jnp.mean(d, axis=(1, 3), keepdims=True)
+        var = jnp.maximum(jnp.mean(d * d, axis=(1, 3), keepdims=True) - m1 * m1, 0.0)
+        y = ((d - m1) * jax.lax.rsqrt(var + self.eps)).reshape(x.shape)
+        return y * scale.astype(jnp.float32) + bias.astype(jnp.float32)
+
+
 def _group_norm(x, name: str, groups: int, eps: float, param_dtype, out_dtype, fast: bool = False):
     """GroupNorm with fp32 statistics. x (N, ..., C): stats over all axes but N, per group
-    (``fast``: the one-pass variance, see ``UNetConfig.fast_norm``)."""
+    (``fast``: one pass over x for the statistics, :class:`ShiftedGroupNorm`; see
+    ``UNetConfig.fast_norm``)."""
+    if fast:
+        return ShiftedGroupNorm(groups, eps, param_dtype, name=name)(x).astype(out_dtype)
     y = nn.GroupNorm(
         num_groups=groups, epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype,
-        use_fast_variance=fast, name=name,
+        use_fast_variance=False, name=name,
     )(x.astype(jnp.float32))
     return y.astype(out_dtype)
 

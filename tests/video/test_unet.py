@@ -355,3 +355,36 @@ def test_mgpu_attention_takes_the_shapes_its_kernel_does(monkeypatch):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     with pytest.raises(ValueError, match="attention_impl"):
         UNetConfig.tiny(attention_impl="flash")
+
+
+def test_shifted_group_norm_is_one_pass_and_exact_where_the_plain_one_pass_cancels():
+    """``fast_norm``'s GroupNorm (:class:`ShiftedGroupNorm`) has ``nn.GroupNorm``'s params and
+    output, also on activations whose mean dwarfs their spread (mean 100, std 0.1: E[x^2] -
+    E[x]^2 in fp32 loses most digits of the variance there, flax's ``use_fast_variance``); and
+    its gradients equal the two-pass GroupNorm's."""
+    import flax.linen as nn
+
+    from dreamitate_jax.video import unet as U
+
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(100.0 + 0.1 * rng.standard_normal((2, 3, 4, 5, 16)), jnp.float32)
+    two = nn.GroupNorm(num_groups=4, epsilon=1e-6, use_fast_variance=False)
+    p = two.init(jax.random.PRNGKey(0), x)
+    p = jax.tree_util.tree_map(lambda a: a + jnp.asarray(rng.standard_normal(a.shape), a.dtype), p)
+    ours = U.ShiftedGroupNorm(4, 1e-6)
+    assert jax.tree_util.tree_structure(ours.init(jax.random.PRNGKey(0), x)) == jax.tree_util.tree_structure(p)
+    x64 = np.asarray(x, np.float64).reshape(2, -1, 4, 4)  # the float64 reference of the same input
+    y64 = (x64 - x64.mean((1, 3), keepdims=True)) / np.sqrt(x64.var((1, 3), keepdims=True) + 1e-6)
+    want = y64.reshape(x.shape) * np.asarray(p["params"]["scale"]) + np.asarray(p["params"]["bias"])
+    np.testing.assert_allclose(np.asarray(two.apply(p, x)), want, rtol=0, atol=2e-3)  # two passes
+    got = np.asarray(ours.apply(p, x))
+    assert np.linalg.norm(got - want) / np.linalg.norm(want) < 1e-4
+    plain = np.asarray(nn.GroupNorm(num_groups=4, epsilon=1e-6, use_fast_variance=True).apply(p, x))
+    assert np.linalg.norm(plain - want) / np.linalg.norm(want) > 1e-2  # the failure it avoids
+    loss = lambda m: (lambda pp, xx: jnp.sum(jnp.sin(m.apply(pp, xx))))
+    g_want = jax.grad(loss(two), argnums=(0, 1))(p, x)
+    g_got = jax.grad(loss(ours), argnums=(0, 1))(p, x)
+    for a, b in zip(jax.tree_util.tree_leaves(g_got), jax.tree_util.tree_leaves(g_want)):
+        assert np.linalg.norm(np.asarray(a) - np.asarray(b)) <= 1e-3 * np.linalg.norm(np.asarray(b)) + 1e-6
+    with pytest.raises(ValueError, match="groups"):
+        U.ShiftedGroupNorm(5, 1e-6).init(jax.random.PRNGKey(0), x)
