@@ -70,7 +70,7 @@ def compare_frames(paths, width: int, height: int) -> list[dict]:
         out.append(dict(path=str(info.path), episode=Path(info.path).name, seed=int(e.meta.seed),
                         fps=float(e.meta.fps), frame=int(idx[k]), first_frame=int(idx[np.nonzero(present)[0][0]]),
                         demo_xyz=T[k, :3, 3].tolist(), first_xyz=T[np.nonzero(present)[0][0], :3, 3].tolist(),
-                        n_frames=int(e.meta.n_frames), rig_size=[int(e.rig.cam1.width), int(e.rig.cam1.height)]))
+                        clip_frames=idx.tolist(), n_frames=int(e.meta.n_frames), rig_size=[int(e.rig.cam1.width), int(e.rig.cam1.height)]))
     return out
 
 
@@ -102,20 +102,27 @@ def _rerun(job: dict) -> dict:
             continue
         T = np.asarray(r.T_world_tool)
         xyz = T[min(job["frame"], len(T) - 1), :3, 3]
+        clip = T[np.minimum(np.asarray(job["clip_frames"], int), len(T) - 1), :3, 3]  # every compared-able frame
         res["reruns"].append(dict(seed=s, xyz=[round(float(v), 5) for v in xyz], success=bool(r.success),
+                                  xyz_clip=np.round(clip, 5).tolist(),
                                   dist_m=float(np.linalg.norm(xyz - np.asarray(job["demo_xyz"]))),
                                   seconds=round(time.time() - t0, 2)))
     return res
 
 
-def _load_generations(paths) -> dict[str, list[np.ndarray]]:
-    """episode name -> the dreams' end points (one per generations.json that tracked it)."""
-    by_ep: dict[str, list[np.ndarray]] = {}
+def _load_generations(paths) -> dict[str, list[dict]]:
+    """episode name -> its dreams (one per generations.json that tracked it): the dream's end
+    point, the packed clip position P5 compared it at (``frame``) and P5's recorded tool there.
+    A dream that was never tracked counts as a miss (``xyz`` None)."""
+    by_ep: dict[str, list[dict]] = {}
     for g in paths:
         rec = json.loads(Path(g).read_text())
         for row in rec["per_episode"]:
+            d = dict(xyz=None)
             if "dream_xyz" in row:
-                by_ep.setdefault(row["episode"], []).append(np.asarray(row["dream_xyz"], float))
+                d = dict(xyz=np.asarray(row["dream_xyz"], float), frame=int(row["frame"]),
+                         demo_xyz=np.asarray(row["demo_xyz"], float))
+            by_ep.setdefault(row["episode"], []).append(d)
     return by_ep
 
 
@@ -137,18 +144,28 @@ def summarise(rows: list[dict], radius: float, generations: dict | None = None) 
                scenes_all_hit=int(np.sum(per_scene == 1.0)), scenes_none_hit=int(np.sum(per_scene == 0.0)),
                median_moved_m=float(np.median(moved)))
     if generations:
-        near, rec = [], []
+        near, rec, per_scene_near = [], [], {}
         for row in rows:
-            for xyz in generations.get(row["episode"], []):
-                ends = [np.asarray(row["demo_xyz"])] + [np.asarray(r["xyz"]) for r in row["reruns"] if "xyz" in r]
-                near.append(min(float(np.linalg.norm(xyz - e)) for e in ends))
-                rec.append(float(np.linalg.norm(xyz - np.asarray(row["demo_xyz"]))))
+            for g in generations.get(row["episode"], []):
+                if g["xyz"] is None:  # untracked: a miss, as in P5
+                    near.append(np.inf), rec.append(np.inf)
+                    continue
+                # every demonstration at the frame P5 compared this dream at (its last tracked
+                # frame: clip position ``frame`` = clip_frames[frame - 1])
+                k = g["frame"] - 1
+                ends = [g["demo_xyz"]] + [np.asarray(r["xyz_clip"][k] if "xyz_clip" in r else r["xyz"])
+                                          for r in row["reruns"] if "xyz" in r]
+                near.append(min(float(np.linalg.norm(g["xyz"] - e)) for e in ends))
+                per_scene_near.setdefault(row["episode"], []).append(near[-1])
+                rec.append(float(np.linalg.norm(g["xyz"] - g["demo_xyz"])))
         near, rec = np.array(near), np.array(rec)
         if near.size:
             out["dreams"] = dict(n=int(near.size), hit_recorded=float(np.mean(rec <= radius)),
                                  median_recorded_m=float(np.median(rec)),
                                  hit_any_demonstration=float(np.mean(near <= radius)),
-                                 median_nearest_demonstration_m=float(np.median(near)))
+                                 median_nearest_demonstration_m=float(np.median(near)),
+                                 scenes_any_dream_hits_any_demonstration=int(sum(
+                                     any(min_d <= radius for min_d in per) for per in per_scene_near.values())))
     return out
 
 
@@ -186,7 +203,7 @@ def main(argv=None) -> int:
     frames = compare_frames(paths, w, h)
     # the scene is rebuilt with the rig the episode was recorded with (its size: 384x224 or so)
     jobs = [dict(episode=f["episode"], seed=f["seed"], fps=f["fps"], frame=f["frame"], demo_xyz=f["demo_xyz"],
-                 rig_size=f["rig_size"], check=i < a.check,
+                 clip_frames=f["clip_frames"], rig_size=f["rig_size"], check=i < a.check,
                  rerun_seeds=[RERUN_SEED0 + 7919 * j + i for j in range(a.reruns)]) for i, f in enumerate(frames)]
     t0 = time.time()
     # spawned, not forked: the parent has JAX (threads) loaded by the clip loader
@@ -200,7 +217,7 @@ def main(argv=None) -> int:
     summary["seconds"] = round(time.time() - t0, 1)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "agreement.json", json.dumps(dict(summary=summary, per_episode=rows), indent=1))
+    atomic_write_text(out / "agreement.json", json.dumps(dict(summary=summary, per_episode=rows)))
     print(json.dumps(summary, indent=1))
     return 0
 
