@@ -21,7 +21,9 @@ Writes ``OUT/agreement.json`` (per episode: the recorded and re-run end points, 
 how far the recorded tool moved from its first visible frame) and prints the summary. With
 ``--generations G`` (a ``small_model_generations.py`` output, one or more), each dream is also
 scored against every demonstration of its scene (the recorded one and the re-runs): the nearest
-one's distance says whether the dream landed on one of the demonstrator's outcomes.
+one's distance says whether the dream landed on one of the demonstrator's outcomes; with two
+or more dreams of a scene, their distances from each other say how spread the model's dreams are
+beside the demonstrator's re-runs.
 """
 
 from __future__ import annotations
@@ -159,13 +161,23 @@ def summarise(rows: list[dict], radius: float, generations: dict | None = None) 
                 per_scene_near.setdefault(row["episode"], []).append(near[-1])
                 rec.append(float(np.linalg.norm(g["xyz"] - g["demo_xyz"])))
         near, rec = np.array(near), np.array(rec)
+        # the dreams' own spread: pairs of tracked dreams of one scene, and how far each dream's
+        # tool ends from where the recorded tool first appears (the demonstrator: median_moved_m)
+        pairs, moved = [], []
+        for row in rows:
+            pts = [g["xyz"] for g in generations.get(row["episode"], []) if g["xyz"] is not None]
+            pairs += [float(np.linalg.norm(p - q)) for i, p in enumerate(pts) for q in pts[i + 1:]]
+            moved += [float(np.linalg.norm(p - np.asarray(row["first_xyz"]))) for p in pts]
         if near.size:
             out["dreams"] = dict(n=int(near.size), hit_recorded=float(np.mean(rec <= radius)),
                                  median_recorded_m=float(np.median(rec)),
                                  hit_any_demonstration=float(np.mean(near <= radius)),
                                  median_nearest_demonstration_m=float(np.median(near)),
                                  scenes_any_dream_hits_any_demonstration=int(sum(
-                                     any(min_d <= radius for min_d in per) for per in per_scene_near.values())))
+                                     any(min_d <= radius for min_d in per) for per in per_scene_near.values())),
+                                 median_moved_m=float(np.median(moved)) if moved else None,
+                                 pairs=len(pairs), median_pair_dist_m=float(np.median(pairs)) if pairs else None,
+                                 pairs_within_radius=float(np.mean(np.array(pairs) <= radius)) if pairs else None)
     return out
 
 

@@ -40,6 +40,9 @@ def test_summary_counts_hits_per_rerun_and_scores_dreams_against_every_demonstra
     assert d["n"] == 4 and d["hit_recorded"] == 0.0 and d["hit_any_demonstration"] == 0.5
     assert d["median_recorded_m"] == pytest.approx(0.1, abs=1e-3)  # 5.01, 10, 10 cm and a miss
     assert d["scenes_any_dream_hits_any_demonstration"] == 1
+    # the dreams' spread: one pair of tracked dreams (scene "a"), 5.0 + 9 cm apart
+    assert d["pairs"] == 1 and d["median_pair_dist_m"] == pytest.approx(np.hypot(0.05, 0.09))
+    assert d["median_moved_m"] == pytest.approx(np.median([np.hypot(0.1, 0.1), np.hypot(0.05, 0.01), 0.3]))
 
 
 def test_rerun_with_the_episode_seed_reproduces_it_and_other_seeds_are_measured():
