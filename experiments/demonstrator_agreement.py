@@ -183,7 +183,7 @@ def summarise(rows: list[dict], radius: float, generations: dict | None = None) 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, help="test episodes (dreamitate collect --split test)")
+    ap.add_argument("--data", help="test episodes (dreamitate collect --split test); not needed with --report")
     ap.add_argument("--n", type=int, default=32)
     ap.add_argument("--reruns", type=int, default=4, help="re-runs of the demonstrator per scene")
     ap.add_argument("--size", default="192x112", help="the clip size P5 packs (the compared frame comes from it)")
@@ -200,6 +200,8 @@ def main(argv=None) -> int:
         summary = summarise(rec["per_episode"], a.radius, _load_generations(a.generations) if a.generations else None)
         print(json.dumps(summary, indent=1))
         return 0
+    if not a.data:
+        ap.error("--data is needed (except with --report)")
     from dreamitate_jax.camera import atomic_write_text
     from dreamitate_jax.data import episode as ep
 
