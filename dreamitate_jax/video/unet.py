@@ -431,7 +431,8 @@ MGPU_BLOCK_Q = 64
 MGPU_BLOCK_KV = None  # None: 128 where it divides the keys, else 64
 MGPU_MAX_CONCURRENT_STEPS = 2
 # Pad the queries up to a multiple of two query blocks (the padded rows are computed and
-# dropped): admits the 1,344-token level (to 1,408, +4.8%). Off by default: not yet measured.
+# dropped): admits the 1,344-token level (to 1,408, +4.8%). Off by default (H200, 2026-12-25:
+# the step 108.91 ms with it, 109.18 without, 107.19 with cuDNN throughout).
 MGPU_PAD_Q = False
 
 
@@ -461,7 +462,8 @@ def _mgpu_attention(q4, k4, v4, blocks):
     dtype = q4.dtype
     # jax 0.11.2's kernel allocates its shared-memory buffers as float16 whatever the inputs
     # (bf16 fails to build: "src had type bfloat16 and dst had type float16"; H200, 2026-12-25),
-    # so it runs in float16: q (scaled), k and v cast, the output cast back.
+    # so it runs in float16: q (scaled), k and v cast, the output cast back. (float16 overflows
+    # past 65,504, where bf16 does not: one more reason this is not the default.)
     scale = 1.0 / np.sqrt(q4.shape[-1])
     q4, k4, v4 = (q4 * scale).astype(jnp.float16), k4.astype(jnp.float16), v4.astype(jnp.float16)
     sq = q4.shape[1]
