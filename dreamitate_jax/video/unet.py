@@ -110,7 +110,7 @@ class UNetConfig:
       fast_norm: GroupNorm statistics in one pass over x (:class:`ShiftedGroupNorm`: the
         shifted-data variance, exact where flax's one-pass ``use_fast_variance`` cancels)
         instead of flax's two passes. Same params. Until 2026-12-25 this was flax's
-        ``use_fast_variance`` (measured 0.8-2.8 ms faster in the full step).
+        ``use_fast_variance`` (measured 0.2-2.8 ms faster in the full step).
       temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
         "conv2d" (default) -- as 2-D (3, 1) convolutions of the (B, T, H*W, C) view, channels
         last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
