@@ -73,6 +73,9 @@ def main(argv=None) -> int:
                    help="constant classifier-free guidance scale (1.0: no unconditional pass; the released "
                         "Dreamitate code samples with 2.0). Constant, not SVD's per-frame ramp: the stereo "
                         "clip's frames are camera 1 then camera 2, so a ramp would guide the views unequally")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="scale of the sampler's initial noise (1.0: the pipeline's own draw, exactly; below 1: "
+                        "a lower-temperature sample, fewer and more typical pushes)")
     a = p.parse_args(argv)
     from dreamitate_jax.jaxcache import enable_compilation_cache
 
@@ -95,6 +98,8 @@ def main(argv=None) -> int:
 
     if not np.isfinite(a.guidance):
         raise ValueError(f"--guidance: expected a finite scale, got {a.guidance}")
+    if not (np.isfinite(a.noise_scale) and a.noise_scale > 0):
+        raise ValueError(f"--noise-scale: expected a positive scale, got {a.noise_scale}")
     if a.source != "real" and not a.checkpoint:
         raise ValueError(f"--source {a.source} needs --checkpoint")
     if a.source == "generate":
@@ -133,9 +138,15 @@ def main(argv=None) -> int:
         vids = []
         for i in range(0, len(paths), a.batch):
             key = jax.random.fold_in(jax.random.PRNGKey(a.seed), i)
-            v = P.generate_jit(params, cfg, cond[i:i + a.batch, 0], cond[i:i + a.batch, 1], key,
+            c1, c2 = cond[i:i + a.batch, 0], cond[i:i + a.batch, 1]
+            noise = None
+            if a.noise_scale != 1.0:  # the pipeline's own draw (its key split), scaled
+                f = cfg.vae.downsample_factor
+                shape = (len(c1), cfg.num_frames, h // f, w // f, cfg.vae.latent_channels)
+                noise = a.noise_scale * jax.random.normal(jax.random.split(key)[1], shape, jax.numpy.float32)
+            v = P.generate_jit(params, cfg, c1, c2, key,
                                num_steps=int(info.get("num_steps", 30)), fps_id=int(info["fps_id"]),
-                               motion_bucket_id=int(info["motion_bucket_id"]), guidance=a.guidance)
+                               motion_bucket_id=int(info["motion_bucket_id"]), guidance=a.guidance, noise=noise)
             vids.append(np.asarray(jax.device_get(v)))
         vids = np.concatenate(vids)
     gen_s = time.time() - t0
@@ -174,7 +185,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tracked = [r["dist_m"] for r in rows if "dist_m" in r]
     res = dict(source=a.source, checkpoint=None if a.checkpoint is None else str(a.checkpoint), n=len(rows), radius_m=a.radius,
-               guidance=a.guidance if a.source == "generate" else None, hit_fraction=hits / max(len(rows), 1),
+               guidance=a.guidance if a.source == "generate" else None,
+               noise_scale=a.noise_scale if a.source == "generate" else None, hit_fraction=hits / max(len(rows), 1),
                untracked=[r["episode"] for r in rows if r["valid_frames"] == 0],
                # an untracked dream counts as infinitely far; a median past them is written as null
                median_dist_m=_finite_or_none(np.median([r.get("dist_m", np.inf) for r in rows])) if rows else None,
