@@ -21,9 +21,7 @@ import datetime as _dt
 import itertools
 import json
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -32,20 +30,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dreamitate_jax.video import unet as U  # noqa: E402
+from geglu_kernel import _median_ms  # noqa: E402  (this folder: the script's own sys.path entry)
 
 # (N = B*T, S tokens, heads, head dim, self-attentions per UNet step)
 SVD_SHAPES = [(25, 5376, 5, 64, 5), (25, 1344, 10, 64, 5)]
-
-
-def _median_ms(fn, iters, warmup):
-    for _ in range(warmup):
-        fn().block_until_ready()
-    ts = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        fn().block_until_ready()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
 
 
 def main(argv=None):
