@@ -73,7 +73,13 @@ def parse_args(argv=None):
                          "cudnn_short_attn (cuDNN for them, where even), fused_qkv (self-attention's "
                          "q, k, v as one matmul), pallas_geglu (the fused Pallas GEGLU kernel), split_geglu (its "
                          "projection as two GEMMs), mgpu_attn (jax's Mosaic GPU flash-attention kernel where the shapes allow), "
-                         "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3)")
+                         "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3), pallas_tattn "
+                         "(the temporal self-attention as one Pallas kernel, UNetConfig.temporal_attention), "
+                         "tbBSxWxS (its pixels per program, warps, stages), tconv_gemm (the temporal convs as one "
+                         "GEMM to the three taps, UNetConfig.temporal_conv='gemm')")
+    ap.add_argument("--interleave", type=int, default=0, metavar="R",
+                    help="after all builds, time the default and every variant again in R interleaved rounds "
+                         "of --iters steps each (drift between variants averages out); medians over the rounds")
     ap.add_argument("--profile-top", type=int, default=0, metavar="N",
                     help="with --profile: print the N GPU kernels with the most time per step")
     ap.add_argument("--hlo-out", default=None, metavar="PATH",
@@ -219,7 +225,7 @@ def main(argv=None):
           f"(compile {compile_s:.1f}s)" + (f", {flops / 1e9:.1f} GFLOP/step -> {flops / ours_ms / 1e9:.2f} TFLOP/s"
                                            if flops else ""), flush=True)
 
-    variants = {}
+    variants, built = {}, {}
     for v in args.variants:
         kw = {}
         for part in v.split("+"):
@@ -239,6 +245,12 @@ def main(argv=None):
                 kw["geglu"] = "pallas"
             elif part == "split_geglu":  # the GEGLU projection as two GEMMs (UNetConfig.geglu="split")
                 kw["geglu"] = "split"
+            elif part == "pallas_tattn":  # the temporal self-attention as one Pallas kernel
+                kw["temporal_attention"] = "pallas"
+            elif part == "tconv_gemm":  # the temporal 3x1x1 convs as one GEMM to the three taps' outputs
+                kw["temporal_conv"] = "gemm"
+            elif part.startswith("tb") and len(part[2:].split("x")) == 3:  # the temporal kernel's blocks
+                pass
             elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
                 pass
             elif part in ("erfc_gelu", "xla_short_attn", "cudnn_short_attn", "fused_qkv", "mpadq") or (
@@ -249,7 +261,8 @@ def main(argv=None):
         vstep = jax.jit(lambda p, x, t, c, a, m=SpatioTemporalUNet(dataclasses.replace(cfg, **kw)):
                         m.apply({"params": p}, x, t, c, a))
         parts = v.split("+")
-        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS)
+        saved = (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS,
+                 kernels.TATTN_BLOCKS)
         msaved = (unet_mod.MGPU_BLOCK_Q, unet_mod.MGPU_BLOCK_KV, unet_mod.MGPU_MAX_CONCURRENT_STEPS, unet_mod.MGPU_PAD_Q)
         for part in parts:  # the Mosaic GPU kernel's tuning: mqN (query block), mkvN (key block),
             # mcsN (pipelined key steps), mpadq (pad the queries, which admits the 1,344-token level)
@@ -264,6 +277,8 @@ def main(argv=None):
         for part in parts:
             if part.startswith("gb"):
                 kernels.GEGLU_BLOCKS = tuple(int(n) for n in part[2:].split("x"))
+            if part.startswith("tb"):
+                kernels.TATTN_BLOCKS = tuple(int(n) for n in part[2:].split("x"))
         if "erfc_gelu" in parts:  # the GEGLU's GELU as before session 31 (nn.gelu, through erfc)
             unet_mod.gelu_exact = lambda g: nn.gelu(g.astype(jnp.float32), approximate=False)
         if "xla_short_attn" in parts:  # XLA attention for the temporal (T-long) sequences
@@ -280,7 +295,8 @@ def main(argv=None):
             variants[v] = dict(error=f"{type(e).__name__}: {str(e)[:400]}")
             continue
         finally:
-            unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS = saved
+            (unet_mod.gelu_exact, unet_mod.CUDNN_MIN_KV_LEN, unet_mod.FUSED_QKV, kernels.GEGLU_BLOCKS,
+             kernels.TATTN_BLOCKS) = saved
             (unet_mod.MGPU_BLOCK_Q, unet_mod.MGPU_BLOCK_KV, unet_mod.MGPU_MAX_CONCURRENT_STEPS,
              unet_mod.MGPU_PAD_Q) = msaved
         vcs = time.perf_counter() - t0
@@ -288,7 +304,22 @@ def main(argv=None):
         v_rel = float(np.linalg.norm(np.asarray(vc(params, *xs)) - out_ours) / max(np.linalg.norm(out_ours), 1e-30))
         variants[v] = dict(ms=round(v_ms, 3), ms_all=[round(t, 3) for t in v_all], compile_s=round(vcs, 1),
                            rel_l2_vs_default=v_rel)
+        built[v] = vc
         print(f"ours variant {v}: {v_ms:.2f} ms/step (compile {vcs:.1f}s; rel L2 vs default {v_rel:.1e})", flush=True)
+
+    interleaved = {}
+    if args.interleave and built:  # every build again, round-robin, so that slow drift hits all alike
+        fns = [("default", compiled)] + list(built.items())
+        times = {name: [] for name, _ in fns}
+        for _ in range(args.interleave):
+            for name, fn in fns:
+                times[name] += _median_ms(lambda: fn(params, *xs), args.iters, 1, lambda o: o.block_until_ready())[1]
+        base = statistics.median(times["default"])
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            interleaved[name] = dict(ms=round(med, 3), n=len(ts), ratio_vs_default=round(med / base, 4))
+            print(f"interleaved ({args.interleave} rounds x {args.iters}): {name}: {med:.2f} ms/step "
+                  f"({med / base:.4f} x default)", flush=True)
 
     rec = dict(
         bench="unet_step", date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -297,7 +328,7 @@ def main(argv=None):
         jax=jax.__version__, jax_device=f"{dev.platform}:{dev.device_kind}",
         ours_ms=round(ours_ms, 3), ours_ms_all=[round(t, 3) for t in ours_all], ours_compile_s=round(compile_s, 1),
         flops_per_step=flops, ours_tflops=round(flops / ours_ms / 1e9, 2) if flops else None,
-        fast_norm=cfg.fast_norm, temporal_conv=cfg.temporal_conv, variants=variants,
+        fast_norm=cfg.fast_norm, temporal_conv=cfg.temporal_conv, variants=variants, interleaved=interleaved,
         xla_flags=os.environ.get("XLA_FLAGS", ""),
     )
 

@@ -165,3 +165,118 @@ def geglu_matmul(x, w, b, *, blocks=None, interpret: bool | None = None):
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     return _geglu(x, w, b, tuple(blocks or GEGLU_BLOCKS), bool(interpret))
+
+
+# ---------------------------------------------------------------------------------------------
+# Temporal self-attention in the frames-major layout
+# ---------------------------------------------------------------------------------------------
+#
+# The SVD UNet's temporal transformer attends over the T frames of every pixel: for each (pixel,
+# head), a (T x T) softmax of T = 25 queries and keys of 64 dims. Its activations are (B, T, S, C),
+# frames major, so XLA's attention first transposes q, k and v to (B * S, heads, T, D) for batched
+# GEMMs of 25 x 64 matrices, and transposes the output back. This kernel reads the (T, D) slice of
+# each (pixel, head) straight from the (B, T, S, C) tensors (T rows of D contiguous elements) and
+# writes the output in the same layout: q, k and v are read once, the output written once, and
+# nothing else reaches memory. One program takes ``block_s`` pixels of one head; frames are padded
+# to the next power of two inside the kernel (masked loads and stores), not in memory.
+
+TATTN_BLOCKS = (16, 4, 2)   # (pixels per program, num_warps, num_stages)
+
+
+def temporal_attention_reference(q, k, v, heads: int):
+    """XLA form of :func:`temporal_attention`: q, k, v (B, T, S, C) -> (B, T, S, C), softmax over T
+    per (batch, pixel, head), logits scaled by 1/sqrt(C / heads), fp32 softmax."""
+    B, T, S, C = q.shape
+    D = C // heads
+    sh = lambda a: a.reshape(B, T, S, heads, D)  # noqa: E731
+    logits = jnp.einsum("btshd,bushd->bshtu", sh(q), sh(k), preferred_element_type=jnp.float32)
+    p = jax.nn.softmax(logits * np.float32(1.0 / np.sqrt(D)), axis=-1)
+    o = jnp.einsum("bshtu,bushd->btshd", p.astype(v.dtype), sh(v), preferred_element_type=jnp.float32)
+    return o.reshape(B, T, S, C).astype(q.dtype)
+
+
+def _tattn_kernel(q_ref, k_ref, v_ref, o_ref, *, T: int, scale: float):
+    from jax.experimental import pallas as pl  # noqa: F401
+    from jax.experimental.pallas import triton as plgpu
+
+    Tp, bs, D = q_ref.shape
+    rows = (jnp.arange(Tp) < T)[:, None]           # (Tp, 1): the real frames
+    cols = (jnp.arange(Tp) < T)[None, :]           # (1, Tp)
+
+    def body(p, carry):
+        q = plgpu.load(q_ref.at[:, p, :], mask=rows, other=0.0)
+        k = plgpu.load(k_ref.at[:, p, :], mask=rows, other=0.0)
+        v = plgpu.load(v_ref.at[:, p, :], mask=rows, other=0.0)
+        s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
+        s = jnp.where(cols, s * np.float32(scale), -jnp.inf)
+        m = jnp.max(s, axis=1, keepdims=True)
+        e = jnp.exp(s - m)
+        denom = jnp.sum(e, axis=1, keepdims=True)
+        o = jnp.dot(e.astype(v.dtype), v, preferred_element_type=jnp.float32) / denom
+        plgpu.store(o_ref.at[:, p, :], o.astype(o_ref.dtype), mask=rows)
+        return carry
+
+    jax.lax.fori_loop(0, bs, body, 0)
+
+
+def _pallas_tattn(q, k, v, heads: int, blocks, interpret: bool):
+    from jax.experimental import pallas as pl
+
+    B, T, S, C = q.shape
+    D = C // heads
+    bs, warps, stages = blocks
+    if D & (D - 1) or bs < 1 or bs & (bs - 1):
+        raise ValueError(f"temporal_attention: head dim {D} and block_s {bs} must be powers of two")
+    while S % bs:  # the largest power of two <= block_s that divides the pixels (1 at worst)
+        bs //= 2
+    Tp = 1 << max(T - 1, 0).bit_length()
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=stages)
+    spec = pl.BlockSpec((None, Tp, bs, D), lambda b, s, h: (b, 0, s, h))
+    return pl.pallas_call(
+        functools.partial(_tattn_kernel, T=T, scale=1.0 / np.sqrt(D)),
+        out_shape=jax.ShapeDtypeStruct((B, T, S, C), q.dtype),
+        grid=(B, S // bs, heads),
+        in_specs=[spec, spec, spec],
+        out_specs=spec,
+        interpret=interpret,
+        **kw,
+    )(q, k, v)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _tattn(q, k, v, heads, blocks, interpret):
+    return _pallas_tattn(q, k, v, heads, blocks, interpret)
+
+
+def _tattn_fwd(q, k, v, heads, blocks, interpret):
+    return _tattn(q, k, v, heads, blocks, interpret), (q, k, v)
+
+
+def _tattn_bwd(heads, blocks, interpret, res, g):
+    q, k, v = res
+    _, vjp = jax.vjp(lambda a, b, c: temporal_attention_reference(a, b, c, heads), q, k, v)
+    return vjp(g)
+
+
+_tattn.defvjp(_tattn_fwd, _tattn_bwd)
+
+
+def temporal_attention(q, k, v, heads: int, *, blocks=None, interpret: bool | None = None):
+    """Self-attention over the frame axis of (B, T, S, C) tensors, in one Pallas kernel.
+
+    For every batch b, pixel s and head h: ``softmax(q_h k_h^T / sqrt(D)) v_h`` over the T frames,
+    with ``q_h = q[b, :, s, h*D:(h+1)*D]`` (T, D), D = C / heads. Returns (B, T, S, C) in q's dtype;
+    fp32 logits and softmax. D must be a power of two. ``blocks`` = (pixels per program, a power of
+    two, lowered until it divides S; num_warps; num_stages), default :data:`TATTN_BLOCKS`;
+    ``interpret`` defaults to True off GPU. Differentiable (the backward pass
+    differentiates :func:`temporal_attention_reference`)."""
+    if q.ndim != 4 or k.shape != q.shape or v.shape != q.shape or q.shape[-1] % heads:
+        raise ValueError(f"temporal_attention: q {q.shape}, k {k.shape}, v {v.shape}, heads {heads}: expected "
+                         "three (B, T, S, C) tensors with C divisible by heads")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    return _tattn(q, k, v, int(heads), tuple(blocks or TATTN_BLOCKS), bool(interpret))

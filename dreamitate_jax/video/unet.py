@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
 
-from .kernels import geglu_matmul, gelu_exact
+from .kernels import geglu_matmul, gelu_exact, temporal_attention
 
 __all__ = [
     "UNetConfig",
@@ -115,7 +115,14 @@ class UNetConfig:
         "conv2d" (default) -- as 2-D (3, 1) convolutions of the (B, T, H*W, C) view, channels
         last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
         "matmul" -- as three (C_in x C_out) matmuls over frame-shifted inputs summed in fp32
-        (same params, same result).
+        (same params, same result); "gemm" -- as one (C_in x 3 C_out) GEMM giving the three
+        taps' outputs of every frame in the compute dtype, then summed frame-shifted in fp32
+        (``TemporalConvGemm``; same params; in bf16 the taps are rounded before the sum).
+      temporal_attention: "xla" (default) -- the temporal transformer's self-attention through
+        ``jax.nn.dot_product_attention`` on (B * H * W, T, heads, D) (XLA transposes q, k, v and
+        the output between the frames-major activations and that layout); "pallas" -- one Pallas
+        kernel that attends over T in the (B, T, H*W, C) layout itself
+        (``kernels.temporal_attention``; inference speed; Pallas' interpreter off GPU). Same params.
       geglu: "xla" (default) -- the feed-forwards' GEGLU as a GEMM then an elementwise kernel;
         "pallas" -- one fused Pallas kernel (``kernels.geglu_matmul``: the (M, 2F) projection never
         reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params. Slower on an H100
@@ -149,6 +156,7 @@ class UNetConfig:
     fast_norm: bool = False
     temporal_conv: str = "conv2d"
     geglu: str = "xla"
+    temporal_attention: str = "xla"
 
     def __post_init__(self):
         n = len(self.block_out_channels)
@@ -184,9 +192,12 @@ class UNetConfig:
             raise ValueError(
                 f"UNetConfig.temporal_context: {self.temporal_context!r}, expected one of {_TEMPORAL_CONTEXT_MODES}"
             )
-        if self.temporal_conv not in ("conv", "conv2d", "matmul"):
+        if self.temporal_conv not in ("conv", "conv2d", "matmul", "gemm"):
             raise ValueError(
-                f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d' or 'matmul'")
+                f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d', 'matmul' or 'gemm'")
+        if self.temporal_attention not in ("xla", "pallas"):
+            raise ValueError(
+                f"UNetConfig.temporal_attention: {self.temporal_attention!r}, expected 'xla' or 'pallas'")
         if self.geglu not in ("xla", "pallas", "split"):
             raise ValueError(f"UNetConfig.geglu: {self.geglu!r}, expected 'xla', 'pallas' or 'split'")
         if self.attention_impl not in _ATTENTION_IMPLS:
@@ -587,6 +598,8 @@ class TemporalResnetBlock(nn.Module):
                 return _TemporalConv3(feats, self.dtype, self.param_dtype, name=name)
             if k == 3 and self.temporal_conv == "conv2d":
                 return TemporalConv2D(feats, self.dtype, self.param_dtype, name=name)
+            if k == 3 and self.temporal_conv == "gemm":
+                return TemporalConvGemm(feats, self.dtype, self.param_dtype, name=name)
             return nn.Conv(feats, (k, 1, 1), padding=((k // 2, k // 2), (0, 0), (0, 0)), dtype=self.dtype,
                            param_dtype=self.param_dtype, name=name)
 
@@ -620,6 +633,34 @@ class _TemporalConv3(nn.Module):
         y = sum(jnp.einsum("bthwc,co->bthwo", xp[:, j:j + T], k[j, 0, 0].astype(self.dtype),
                            preferred_element_type=jnp.float32) for j in range(3))
         return (y + b.astype(jnp.float32)).astype(self.dtype)
+
+
+class TemporalConvGemm(nn.Module):
+    """A 3x1x1 convolution along T (padding 1) as one GEMM and one elementwise pass: every frame's
+    outputs for the three taps, ``z_j = x W_j`` (the (C_in, 3 C_out) matrix ``[W_0 | W_1 | W_2]``,
+    written in the compute dtype), then ``y_t = z_0[t-1] + z_1[t] + z_2[t+1] + b`` in fp32 (zero
+    beyond the ends). A cuBLAS GEMM at the GEMM rate instead of cuDNN's (3, 1) convolution, whose
+    three-tap reduction (K = 3 C_in) ran at about half the rate of the 3x3 convolutions (~310
+    against ~600 TFLOP/s, H100, benchmarks/RESULTS.md); the cost is the (M, 3 C_out) intermediate.
+    Same params as ``nn.Conv(features, (3, 1, 1))``: ``kernel (3, 1, 1, C_in, C_out)``, ``bias``."""
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):  # (B, T, H, W, C_in) -> (B, T, H, W, C_out)
+        C, O = x.shape[-1], self.features
+        k = self.param("kernel", nn.initializers.lecun_normal(), (3, 1, 1, C, O), self.param_dtype)
+        b = self.param("bias", nn.initializers.zeros_init(), (O,), self.param_dtype)
+        w = jnp.concatenate([k[0, 0, 0], k[1, 0, 0], k[2, 0, 0]], axis=1).astype(self.dtype)  # (C, 3 O)
+        z = jax.lax.dot_general(x.astype(self.dtype), w, (((x.ndim - 1,), (0,)), ((), ())))
+        z = z.astype(jnp.float32)
+        z0, z1, z2 = z[..., :O], z[..., O:2 * O], z[..., 2 * O:]
+        zero = jnp.zeros_like(z1[:, :1])
+        y = (z1 + jnp.concatenate([zero, z0[:, :-1]], axis=1) + jnp.concatenate([z2[:, 1:], zero], axis=1)
+             + b.astype(jnp.float32))
+        return y.astype(self.dtype)
 
 
 class TemporalConv2D(nn.Module):
@@ -678,10 +719,19 @@ class Attention(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
+    frames_kernel: bool = False  # x (B, T, S, C), self-attention over T: kernels.temporal_attention
 
     @nn.compact
     def __call__(self, x, context=None):
         inner = self.heads * self.dim_head
+        if self.frames_kernel:
+            if context is not None or x.ndim != 4 or self.dim_head & (self.dim_head - 1):
+                raise ValueError("Attention(frames_kernel=True): self-attention of a (B, T, S, C) tensor with a "
+                                 f"power-of-two head dim only (got x {x.shape}, head dim {self.dim_head})")
+            dense = lambda feats, name, bias=False: nn.Dense(  # noqa: E731
+                feats, use_bias=bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            q, k, v = (dense(inner, n)(x) for n in ("to_q", "to_k", "to_v"))
+            return dense(x.shape[-1], "to_out_0", bias=True)(temporal_attention(q, k, v, self.heads))
         dense = lambda feats, name, bias=False: nn.Dense(  # noqa: E731
             feats, use_bias=bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
         ctx = x if context is None else context.astype(self.dtype)
@@ -822,6 +872,7 @@ class TemporalBasicTransformerBlock(nn.Module):
     param_dtype: Any = jnp.float32
     impl: str | None = "auto"
     geglu: str = "xla"
+    temporal_attention: str = "xla"
 
     @nn.compact
     def __call__(self, x, context):
@@ -833,8 +884,12 @@ class TemporalBasicTransformerBlock(nn.Module):
                                       geglu=self.geglu, name=name)
         # time_mix_inner_dim == dim in SVD, so ff_in and ff are residual
         x = x + ff("ff_in")(ln(x, "norm_in"))
-        h = jnp.swapaxes(ln(x, "norm1"), 1, 2)                      # (B, HW, T, C)
-        x = x + jnp.swapaxes(Attention(name="attn1", **att)(h), 1, 2)
+        if self.temporal_attention == "pallas" and self.dim_head & (self.dim_head - 1) == 0:
+            # attends over T in this layout (kernels.temporal_attention; head dims 2^k only)
+            x = x + Attention(name="attn1", frames_kernel=True, **att)(ln(x, "norm1"))
+        else:
+            h = jnp.swapaxes(ln(x, "norm1"), 1, 2)                  # (B, HW, T, C)
+            x = x + jnp.swapaxes(Attention(name="attn1", **att)(h), 1, 2)
         h = ln(x, "norm2")
         if self.temporal_context == "first_frame":
             a = Attention(name="attn2", **att)(h.reshape(B, T * S, C), context[:, 0]).reshape(B, T, S, C)
@@ -856,6 +911,7 @@ class TransformerSpatioTemporalModel(nn.Module):
     impl: str | None = "auto"
     fast_norm: bool = False
     geglu: str = "xla"
+    temporal_attention: str = "xla"
 
     @nn.compact
     def __call__(self, x, context):
@@ -877,6 +933,7 @@ class TransformerSpatioTemporalModel(nn.Module):
         for i in range(self.num_layers):
             h = BasicTransformerBlock(name=f"transformer_blocks_{i}", **blk)(h, context)
             hm = TemporalBasicTransformerBlock(temporal_context=self.temporal_context,
+                                               temporal_attention=self.temporal_attention,
                                                name=f"temporal_transformer_blocks_{i}", **blk)(
                 h + pos[None, :, None, :], context)
             h = mixer(h, hm)
@@ -933,7 +990,7 @@ class _Block(nn.Module):
                             cfg.fast_norm, cfg.temporal_conv, name=f"resnets_{i}")
         attn = lambda i: Tr(self.heads, self.transformer_layers, cfg.temporal_context,  # noqa: E731
                             cfg.norm_num_groups, dt, pdt, cfg.attention_impl, cfg.fast_norm,
-                            cfg.geglu, name=f"attentions_{i}")
+                            cfg.geglu, cfg.temporal_attention, name=f"attentions_{i}")
         return res, attn, dt, pdt
 
     @nn.compact

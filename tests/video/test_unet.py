@@ -173,14 +173,27 @@ def test_per_frame_temporal_mode_odd_size_remat_parity(ref):
 
 
 @pytest.mark.parity
-@pytest.mark.parametrize("temporal_conv", ["matmul", "conv"])
+@pytest.mark.parametrize("temporal_conv", ["matmul", "conv", "gemm"])
 def test_fast_norm_and_temporal_conv_variants_parity(ref, temporal_conv):
     """The speed variants (one-pass GroupNorm variance, the 3x1x1 temporal convs as matmuls or
-    as 3-D convs, the form before TemporalConv2D) load the same weights and still match
-    diffusers."""
+    as 3-D convs, the form before TemporalConv2D, or as one GEMM to the three taps' outputs) load
+    the same weights and still match diffusers."""
     model, d, _, _ = ref
     cfg, params = weights.load_unet(d, fast_norm=True, temporal_conv=temporal_conv)
     x, ts, ctx, ids = _inputs(np.random.default_rng(4), B=1, T=5, H=8, W=8, L=3, D=32, per_frame=False)
+    want = _torch_ref(model, x, ts, ctx, ids)
+    got = _ours(cfg, params, x, ts, ctx, ids)
+    assert _rel(got, want) <= 1e-4, _rel(got, want)
+
+
+@pytest.mark.parity
+def test_temporal_attention_kernel_parity(ref):
+    """``temporal_attention="pallas"``: the temporal transformers' self-attention as one Pallas
+    kernel over the frames-major (B, T, H*W, C) activations (its interpreter on this CPU; T = 5
+    frames are padded to 8 inside the kernel) loads the same weights and matches diffusers."""
+    model, d, _, _ = ref
+    cfg, params = weights.load_unet(d, temporal_attention="pallas")
+    x, ts, ctx, ids = _inputs(np.random.default_rng(5), B=1, T=5, H=8, W=8, L=3, D=32, per_frame=False)
     want = _torch_ref(model, x, ts, ctx, ids)
     got = _ours(cfg, params, x, ts, ctx, ids)
     assert _rel(got, want) <= 1e-4, _rel(got, want)
