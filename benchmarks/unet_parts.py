@@ -55,8 +55,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--parts", nargs="+", default=["tattn", "tconv", "gn"])
-    ap.add_argument("--tattn-blocks", nargs="+", default=["8x4x2", "16x4x2", "16x2x2", "16x4x3", "32x4x2", "32x8x2"],
-                    metavar="BSxWARPSxSTAGES")
+    ap.add_argument("--tattn-blocks", nargs="+", default=["16x4x2", "16x2x2", "32x4x3", "16x4x2x2", "16x4x2x4", "16x8x2x4", "32x8x3x4"],
+                    metavar="BSxWARPSxSTAGES[xGROUP]")
     ap.add_argument("--out", default="benchmarks/unet_parts.jsonl")
     args = ap.parse_args(argv)
     T, dt = 25, jnp.bfloat16

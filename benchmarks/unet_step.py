@@ -75,7 +75,7 @@ def parse_args(argv=None):
                          "projection as two GEMMs), mgpu_attn (jax's Mosaic GPU flash-attention kernel where the shapes allow), "
                          "gbBMxBNxBKxWxS (that kernel's blocks, warps, stages, e.g. gb128x128x64x8x3), pallas_tattn "
                          "(the temporal self-attention as one Pallas kernel, UNetConfig.temporal_attention), "
-                         "tbBSxWxS (its pixels per program, warps, stages), tconv_gemm (the temporal convs as one "
+                         "tbBSxWxS[xG] (its pixels per program, warps, stages, pixels per dot), tconv_gemm (the temporal convs as one "
                          "GEMM to the three taps, UNetConfig.temporal_conv='gemm')")
     ap.add_argument("--interleave", type=int, default=0, metavar="R",
                     help="after all builds, time the default and every variant again in R interleaved rounds "
@@ -249,7 +249,7 @@ def main(argv=None):
                 kw["temporal_attention"] = "pallas"
             elif part == "tconv_gemm":  # the temporal 3x1x1 convs as one GEMM to the three taps' outputs
                 kw["temporal_conv"] = "gemm"
-            elif part.startswith("tb") and len(part[2:].split("x")) == 3:  # the temporal kernel's blocks
+            elif part.startswith("tb") and len(part[2:].split("x")) in (3, 4):  # the temporal kernel's blocks
                 pass
             elif part.startswith("gb") and len(part[2:].split("x")) == 5:  # its blocks: gbBMxBNxBKxWARPSxSTAGES
                 pass

@@ -180,7 +180,7 @@ def geglu_matmul(x, w, b, *, blocks=None, interpret: bool | None = None):
 # nothing else reaches memory. One program takes ``block_s`` pixels of one head; frames are padded
 # to the next power of two inside the kernel (masked loads and stores), not in memory.
 
-TATTN_BLOCKS = (16, 4, 2)   # (pixels per program, num_warps, num_stages)
+TATTN_BLOCKS = (16, 4, 2, 1)   # (pixels per program, num_warps, num_stages, pixels per dot)
 
 
 def temporal_attention_reference(q, k, v, heads: int):
@@ -195,28 +195,41 @@ def temporal_attention_reference(q, k, v, heads: int):
     return o.reshape(B, T, S, C).astype(q.dtype)
 
 
-def _tattn_kernel(q_ref, k_ref, v_ref, o_ref, *, T: int, scale: float):
-    from jax.experimental import pallas as pl  # noqa: F401
+def _tattn_kernel(q_ref, k_ref, v_ref, o_ref, *, T: int, scale: float, group: int):
+    """One program: ``bs`` pixels of one head, ``group`` pixels per pair of dots. With group G > 1
+    the G pixels' (Tp, D) slices are stacked into (Tp G, D) operands and the (Tp G)^2 logits are
+    masked to the block diagonal (a key counts only for queries of its own pixel): G times the
+    FLOPs of the G separate products, in dots large enough to keep the tensor cores busy."""
+    from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
 
     Tp, bs, D = q_ref.shape
-    rows = (jnp.arange(Tp) < T)[:, None]           # (Tp, 1): the real frames
-    cols = (jnp.arange(Tp) < T)[None, :]           # (1, Tp)
+    G = group
+    if G == 1:
+        rows = (jnp.arange(Tp) < T)[:, None]           # (Tp, 1): the real frames
+        valid = (jnp.arange(Tp) < T)[None, :]          # keys that exist
+    else:
+        rows = (jnp.arange(Tp) < T)[:, None, None]     # (Tp, 1, 1)
+        r = jnp.arange(Tp * G)                         # row / column r is frame r // G of pixel r % G
+        valid = ((r[:, None] % G) == (r[None, :] % G)) & ((r[None, :] // G) < T)
 
-    def body(p, carry):
-        q = plgpu.load(q_ref.at[:, p, :], mask=rows, other=0.0)
-        k = plgpu.load(k_ref.at[:, p, :], mask=rows, other=0.0)
-        v = plgpu.load(v_ref.at[:, p, :], mask=rows, other=0.0)
+    def body(i, carry):
+        idx = (slice(None), i, slice(None)) if G == 1 else (slice(None), pl.ds(i * G, G), slice(None))
+        q, k, v = (plgpu.load(ref.at[idx], mask=rows, other=0.0) for ref in (q_ref, k_ref, v_ref))
+        if G > 1:
+            q, k, v = (a.reshape(Tp * G, D) for a in (q, k, v))
         s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
-        s = jnp.where(cols, s * np.float32(scale), -jnp.inf)
+        s = jnp.where(valid, s * np.float32(scale), -jnp.inf)
         m = jnp.max(s, axis=1, keepdims=True)
         e = jnp.exp(s - m)
         denom = jnp.sum(e, axis=1, keepdims=True)
         o = jnp.dot(e.astype(v.dtype), v, preferred_element_type=jnp.float32) / denom
-        plgpu.store(o_ref.at[:, p, :], o.astype(o_ref.dtype), mask=rows)
+        if G > 1:
+            o = o.reshape(Tp, G, D)
+        plgpu.store(o_ref.at[idx], o.astype(o_ref.dtype), mask=rows)
         return carry
 
-    jax.lax.fori_loop(0, bs, body, 0)
+    jax.lax.fori_loop(0, bs // G, body, 0)
 
 
 def _pallas_tattn(q, k, v, heads: int, blocks, interpret: bool):
@@ -224,11 +237,12 @@ def _pallas_tattn(q, k, v, heads: int, blocks, interpret: bool):
 
     B, T, S, C = q.shape
     D = C // heads
-    bs, warps, stages = blocks
-    if D & (D - 1) or bs < 1 or bs & (bs - 1):
-        raise ValueError(f"temporal_attention: head dim {D} and block_s {bs} must be powers of two")
+    bs, warps, stages, group = (tuple(blocks) + (1,))[:4]
+    if D & (D - 1) or bs < 1 or bs & (bs - 1) or group < 1 or group & (group - 1):
+        raise ValueError(f"temporal_attention: head dim {D}, block_s {bs} and group {group} must be powers of two")
     while S % bs:  # the largest power of two <= block_s that divides the pixels (1 at worst)
         bs //= 2
+    group = min(group, bs)
     Tp = 1 << max(T - 1, 0).bit_length()
     kw = {}
     if not interpret:
@@ -237,7 +251,7 @@ def _pallas_tattn(q, k, v, heads: int, blocks, interpret: bool):
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=stages)
     spec = pl.BlockSpec((None, Tp, bs, D), lambda b, s, h: (b, 0, s, h))
     return pl.pallas_call(
-        functools.partial(_tattn_kernel, T=T, scale=1.0 / np.sqrt(D)),
+        functools.partial(_tattn_kernel, T=T, scale=1.0 / np.sqrt(D), group=group),
         out_shape=jax.ShapeDtypeStruct((B, T, S, C), q.dtype),
         grid=(B, S // bs, heads),
         in_specs=[spec, spec, spec],
@@ -271,7 +285,8 @@ def temporal_attention(q, k, v, heads: int, *, blocks=None, interpret: bool | No
     For every batch b, pixel s and head h: ``softmax(q_h k_h^T / sqrt(D)) v_h`` over the T frames,
     with ``q_h = q[b, :, s, h*D:(h+1)*D]`` (T, D), D = C / heads. Returns (B, T, S, C) in q's dtype;
     fp32 logits and softmax. D must be a power of two. ``blocks`` = (pixels per program, a power of
-    two, lowered until it divides S; num_warps; num_stages), default :data:`TATTN_BLOCKS`;
+    two, lowered until it divides S; num_warps; num_stages; optionally pixels per dot, a power of
+    two, see ``_tattn_kernel``), default :data:`TATTN_BLOCKS`;
     ``interpret`` defaults to True off GPU. Differentiable (the backward pass
     differentiates :func:`temporal_attention_reference`)."""
     if q.ndim != 4 or k.shape != q.shape or v.shape != q.shape or q.shape[-1] % heads:

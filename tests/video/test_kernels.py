@@ -78,12 +78,13 @@ def _qkv(B, T, S, C, seed=0):
     return tuple(rng.standard_normal((B, T, S, C)).astype(np.float32) for _ in range(3))
 
 
-@pytest.mark.parametrize("T", [25, 8])  # SVD's 25 frames (padded to 32 in the kernel), and a power of two
-def test_temporal_attention_matches_torch(T):
+@pytest.mark.parametrize("T,group", [(25, 1), (8, 1), (25, 4)])  # SVD's 25 frames (padded to 32 in the kernel),
+def test_temporal_attention_matches_torch(T, group):  # a power of two; 4 pixels per block-diagonal dot
     torch = pytest.importorskip("torch")
     B, S, C, heads = 2, 32, 64, 4
     q, k, v = _qkv(B, T, S, C)
-    got = np.asarray(temporal_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), heads, blocks=(16, 4, 2)))
+    got = np.asarray(temporal_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), heads,
+                                        blocks=(16, 4, 2, group)))
     # torch: (B, T, S, heads, D) -> (B, S, heads, T, D), attention over T
     to = lambda a: torch.from_numpy(a).reshape(B, T, S, heads, C // heads).permute(0, 2, 3, 1, 4)  # noqa: E731
     want = torch.nn.functional.scaled_dot_product_attention(to(q), to(k), to(v))
