@@ -21,10 +21,13 @@ PY
 )
 echo "best temporal-attention blocks: ${TB:-default}"
 K="pallas_tattn${TB:++$TB}"
+# VARIANTS overrides the list; @K in it stands for the kernel variant with those blocks
+V=${VARIANTS:-"fast_norm @K tconv_gemm fast_norm+@K fast_norm+@K+tconv_gemm"}
+V=${V//@K/$K}
 TORCH=--skip-torch
 python3 -c "import diffusers" 2>/dev/null && TORCH=--skip-compile
 timeout ${UNET_S:-380} python3 benchmarks/unet_step.py $TORCH --iters ${ITERS:-10} --warmup 3 \
   --interleave ${ROUNDS:-2} --out "$OUT/unet_step.jsonl" \
-  --variants ${VARIANTS:-fast_norm "$K" tconv_gemm "fast_norm+$K" "fast_norm+$K+tconv_gemm"} 2>&1 \
+  --variants $V 2>&1 \
   | grep -v "^W0\|^I0" | tee "$OUT/unet_step.log" | grep -E "ms|rror|ailed" | tail -24
 echo "parts.sh done after $(elapsed) s"
