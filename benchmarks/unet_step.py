@@ -63,11 +63,15 @@ def parse_args(argv=None):
     ap.add_argument("--channels-last", action="store_true", help="torch model + input in channels_last")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also write a jax.profiler trace of 3 of our steps to DIR (TensorBoard / Perfetto)")
-    ap.add_argument("--fast-norm", action="store_true", help="UNetConfig.fast_norm (one-pass GroupNorm variance)")
+    ap.add_argument("--fast-norm", choices=["on", "off"], default=None,
+                    help="UNetConfig.fast_norm (one-pass GroupNorm statistics; default: the config's, on)")
+    ap.add_argument("--temporal-attention", choices=["auto", "xla", "pallas"], default="auto",
+                    help="UNetConfig.temporal_attention")
     ap.add_argument("--temporal-conv", choices=["conv2d", "conv", "matmul"], default="conv2d",
                     help="UNetConfig.temporal_conv")
     ap.add_argument("--variants", nargs="*", default=[], metavar="V",
                     help="also time ours with these variants in the same run, parts joined by '+': fast_norm, "
+                         "two_pass_norm, xla_tattn (the defaults before session 47), "
                          "matmul, conv2d, conv3d, xla_attention, erfc_gelu (the GEGLU's GELU through erfc, as "
                          "before), xla_short_attn (XLA attention for key sequences < 64, now the default), "
                          "cudnn_short_attn (cuDNN for them, where even), fused_qkv (self-attention's "
@@ -148,8 +152,10 @@ def main(argv=None):
         args.iters, args.warmup = min(args.iters, 3), 1
     else:
         cfg = UNetConfig.svd_xt()
-    cfg = dataclasses.replace(cfg, dtype=args.dtype, attention_impl=args.attention, fast_norm=args.fast_norm,
-                              temporal_conv=args.temporal_conv)
+    cfg = dataclasses.replace(cfg, dtype=args.dtype, attention_impl=args.attention,
+                              temporal_conv=args.temporal_conv, temporal_attention=args.temporal_attention)
+    if args.fast_norm is not None:
+        cfg = dataclasses.replace(cfg, fast_norm=args.fast_norm == "on")
     B, T, H, W = args.batch, args.frames, args.height // 8, args.width // 8
     dev = jax.devices()[0]
     print(f"jax {jax.__version__} on {dev.platform}:{dev.device_kind}; "
@@ -231,6 +237,10 @@ def main(argv=None):
         for part in v.split("+"):
             if part == "fast_norm":
                 kw["fast_norm"] = True
+            elif part == "two_pass_norm":  # flax's two-pass GroupNorm (the default before session 47)
+                kw["fast_norm"] = False
+            elif part == "xla_tattn":  # the temporal self-attention through XLA (the default before session 47)
+                kw["temporal_attention"] = "xla"
             elif part == "matmul":
                 kw["temporal_conv"] = "matmul"
             elif part == "conv2d":

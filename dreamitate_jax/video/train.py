@@ -669,6 +669,10 @@ class LatentCache:
 def _unet_cfg(pcfg, tcfg: TrainConfig):
     ucfg = pcfg.unet
     kw = {}
+    if ucfg.temporal_attention == "auto":
+        # the Pallas temporal-attention kernel is an inference speed-up: its backward pass is XLA's
+        # attention anyway, and GSPMD cannot partition a Pallas call over the data mesh
+        kw["temporal_attention"] = "xla"
     if tcfg.remat == "blocks":
         kw["remat"] = True
     if tcfg.compute_dtype is not None:

@@ -109,8 +109,9 @@ class UNetConfig:
         where :func:`mgpu_attention_blocks` admits the shapes, "auto" elsewhere.
       fast_norm: GroupNorm statistics in one pass over x (:class:`ShiftedGroupNorm`: the
         shifted-data variance, exact where flax's one-pass ``use_fast_variance`` cancels)
-        instead of flax's two passes. Same params. Until 2026-12-25 this was flax's
-        ``use_fast_variance`` (measured 0.2-2.8 ms faster in the full step).
+        instead of flax's two passes (False). Same params. The default since session 47
+        (2026-12-25): 0.8-1.4 ms of the full step on an H100 (benchmarks/RESULTS.md). Model
+        packs written before then say ``fast_norm: false`` and keep the two-pass form.
       temporal_conv: "conv" -- the temporal ResBlocks' 3x1x1 kernels as 3-D convolutions;
         "conv2d" (default) -- as 2-D (3, 1) convolutions of the (B, T, H*W, C) view, channels
         last (``TemporalConv2D``: no layout transposes around cuDNN on GPU);
@@ -118,11 +119,14 @@ class UNetConfig:
         (same params, same result); "gemm" -- as one (C_in x 3 C_out) GEMM giving the three
         taps' outputs of every frame in the compute dtype, then summed frame-shifted in fp32
         (``TemporalConvGemm``; same params; in bf16 the taps are rounded before the sum).
-      temporal_attention: "xla" (default) -- the temporal transformer's self-attention through
+      temporal_attention: "xla" -- the temporal transformer's self-attention through
         ``jax.nn.dot_product_attention`` on (B * H * W, T, heads, D) (XLA transposes q, k, v and
         the output between the frames-major activations and that layout); "pallas" -- one Pallas
         kernel that attends over T in the (B, T, H*W, C) layout itself
-        (``kernels.temporal_attention``; inference speed; Pallas' interpreter off GPU). Same params.
+        (``kernels.temporal_attention``; Pallas' interpreter off GPU); "auto" (default) -- the
+        kernel on GPU, XLA elsewhere. Same params. The kernel took 2.8-3.1 ms off the full step
+        on an H100 (2026-12-25). Training runs "auto" as "xla" (``video.train``): the kernel's
+        backward pass is XLA's anyway, and GSPMD cannot split a Pallas call over a data mesh.
       geglu: "xla" (default) -- the feed-forwards' GEGLU as a GEMM then an elementwise kernel;
         "pallas" -- one fused Pallas kernel (``kernels.geglu_matmul``: the (M, 2F) projection never
         reaches memory; fp32 epilogue; Pallas' interpreter off GPU). Same params. Slower on an H100
@@ -153,10 +157,10 @@ class UNetConfig:
     param_dtype: Any = "float32"
     remat: bool = False
     attention_impl: str | None = "auto"
-    fast_norm: bool = False
+    fast_norm: bool = True
     temporal_conv: str = "conv2d"
     geglu: str = "xla"
-    temporal_attention: str = "xla"
+    temporal_attention: str = "auto"
 
     def __post_init__(self):
         n = len(self.block_out_channels)
@@ -195,9 +199,9 @@ class UNetConfig:
         if self.temporal_conv not in ("conv", "conv2d", "matmul", "gemm"):
             raise ValueError(
                 f"UNetConfig.temporal_conv: {self.temporal_conv!r}, expected 'conv', 'conv2d', 'matmul' or 'gemm'")
-        if self.temporal_attention not in ("xla", "pallas"):
+        if self.temporal_attention not in ("xla", "pallas", "auto"):
             raise ValueError(
-                f"UNetConfig.temporal_attention: {self.temporal_attention!r}, expected 'xla' or 'pallas'")
+                f"UNetConfig.temporal_attention: {self.temporal_attention!r}, expected 'xla', 'pallas' or 'auto'")
         if self.geglu not in ("xla", "pallas", "split"):
             raise ValueError(f"UNetConfig.geglu: {self.geglu!r}, expected 'xla', 'pallas' or 'split'")
         if self.attention_impl not in _ATTENTION_IMPLS:
@@ -884,7 +888,9 @@ class TemporalBasicTransformerBlock(nn.Module):
                                       geglu=self.geglu, name=name)
         # time_mix_inner_dim == dim in SVD, so ff_in and ff are residual
         x = x + ff("ff_in")(ln(x, "norm_in"))
-        if self.temporal_attention == "pallas" and self.dim_head & (self.dim_head - 1) == 0:
+        kernel = self.temporal_attention == "pallas" or (self.temporal_attention == "auto"
+                                                          and jax.default_backend() == "gpu")
+        if kernel and self.dim_head & (self.dim_head - 1) == 0:
             # attends over T in this layout (kernels.temporal_attention; head dims 2^k only)
             x = x + Attention(name="attn1", frames_kernel=True, **att)(ln(x, "norm1"))
         else:

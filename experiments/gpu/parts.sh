@@ -22,7 +22,7 @@ PY
 echo "best temporal-attention blocks: ${TB:-default}"
 K="pallas_tattn${TB:++$TB}"
 # VARIANTS overrides the list; @K in it stands for the kernel variant with those blocks
-V=${VARIANTS:-"fast_norm @K tconv_gemm fast_norm+@K fast_norm+@K+tconv_gemm"}
+V=${VARIANTS:-"two_pass_norm+xla_tattn xla_tattn two_pass_norm @K tconv_gemm"}
 V=${V//@K/$K}
 TORCH=--skip-torch
 python3 -c "import diffusers" 2>/dev/null && TORCH=--skip-compile

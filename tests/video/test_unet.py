@@ -309,6 +309,31 @@ def test_bad_inputs_raise():
         UNetConfig.from_diffusers_config({"_class_name": "UNet2DConditionModel"})
 
 
+def test_auto_temporal_attention_is_the_kernel_on_gpu_only_and_never_in_training(monkeypatch):
+    """``temporal_attention="auto"`` (the default) traces the Pallas kernel where the backend is a
+    GPU and XLA's attention elsewhere; the train step turns "auto" into "xla" (the kernel is not
+    partitioned over a data mesh, and its backward pass is XLA's anyway)."""
+    from dreamitate_jax.video import train as TR
+    from dreamitate_jax.video import unet as U
+    from types import SimpleNamespace
+
+    blk = U.TemporalBasicTransformerBlock(heads=2, dim_head=16, temporal_attention="auto")
+    x, ctx = jnp.zeros((1, 5, 8, 32)), jnp.zeros((1, 1, 1, 32))
+    p = blk.init(jax.random.PRNGKey(0), x, ctx)
+
+    def has_kernel():
+        return "pallas_call" in str(jax.make_jaxpr(lambda p: blk.apply(p, x, ctx))(p))
+
+    assert not has_kernel()                                   # this CPU
+    monkeypatch.setattr(U.jax, "default_backend", lambda: "gpu")
+    assert has_kernel()                                       # traced only: nothing is compiled for a GPU
+    assert UNetConfig().temporal_attention == "auto" and UNetConfig().fast_norm
+    pcfg = SimpleNamespace(unet=UNetConfig.tiny())            # _unet_cfg reads the pipeline's .unet only
+    assert TR._unet_cfg(pcfg, TR.TrainConfig()).temporal_attention == "xla"
+    pinned = SimpleNamespace(unet=UNetConfig.tiny(temporal_attention="pallas"))
+    assert TR._unet_cfg(pinned, TR.TrainConfig()).temporal_attention == "pallas"
+
+
 def test_auto_attention_routes_what_cudnn_training_refuses_to_xla(monkeypatch):
     """On a GPU, "auto" gives cuDNN the spatial attention of the full SVD step (even lengths of 84
     tokens and more) and XLA the temporal attention (T = 25 frames: odd, which cuDNN's training
