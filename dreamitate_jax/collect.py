@@ -10,9 +10,10 @@ seed is a hash of ``(seed, i)`` (:func:`episode_seed`), so a resumed run writes 
 an uninterrupted run would.  A demonstration that fails its task metric is retried with the
 next attempt's seed (``(seed, i, attempt)``, up to ``max_attempts``: the paper's data are
 successful demonstrations); if every attempt fails the last one that ran is kept with
-``success: false``.  Attempts are tried without rendering; only the chosen one is rendered
-(the physics does not depend on rendering; the rerun is checked to be identical).  On start, stale ``*.tmp-*`` folders of an interrupted run are removed and
-finished episodes are skipped.
+``success: false``.  Each attempt is rendered as it runs (one pass of the physics per attempt;
+until 2026-12-25 every attempt ran once unrendered and the chosen one again with rendering,
+which gave the same episodes at about twice the simulation cost).  On start, stale ``*.tmp-*``
+folders of an interrupted run are removed and finished episodes are skipped.
 
 Parallelism: one process per core (``multiprocessing`` with the ``spawn`` start method --
 OSMesa / EGL contexts do not survive ``fork``), each with its own MuJoCo renderer.
@@ -70,6 +71,35 @@ def _rig(size):
     return rig
 
 
+def _record_attempt(task, eseed, split, rig, cfg, size, writer, hold: bool):
+    """One demonstration of scene seed ``eseed``, both views rendered at every frame: streamed
+    into ``writer``, or, with ``hold`` (push-shape's goal overlay, known only at the end), kept
+    in memory and returned. Returns ``(DemoResult, held frame pairs)``."""
+    from dreamitate_jax.sim import demonstrator as dm
+    from dreamitate_jax.sim import render
+
+    w, h = int(size[0]), int(size[1])
+    state, held = {}, []
+
+    def hook(m):
+        state["r"] = render.Renderer(m, w, h)
+
+    def on_frame(m, d, i):
+        r = state["r"]
+        pair = (r.render(d, "cam1", depth=False, seg=False)["rgb"], r.render(d, "cam2", depth=False, seg=False)["rgb"])
+        if hold:
+            held.append(pair)
+        else:
+            writer.add(*pair)
+
+    try:
+        res = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg, on_frame=on_frame, model_hook=hook)
+    finally:
+        if "r" in state:
+            state["r"].close()
+    return res, held
+
+
 def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed: int = 0, fps: float = 30.0,
                 size: Sequence[int] = FULL_SIZE, max_attempts: int = 10, hand: bool = True,
                 target_overlay: bool = True, steps: int = 1) -> dict:
@@ -88,53 +118,40 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     from dreamitate_jax.data.episode import EpisodeWriter, make_tool_poses
     from dreamitate_jax.sim import demonstrator as dm
-    from dreamitate_jax.sim import render
 
     t0 = time.time()
     path = Path(out) / episode_name(index)
     if path.exists():
         return dict(index=index, path=str(path), skipped=True, success=None, attempts=0, seed=None, seconds=0.0)
     rig = _rig(size)
-    w, h = int(size[0]), int(size[1])
     cfg = dm.DemoConfig(fps=float(fps), hand=hand, steps=int(steps))
-    # Find the first attempt whose demonstration succeeds without rendering (physics does not
-    # depend on rendering, so the rendered rerun is the same demonstration), then record it.
-    chosen, err = None, None
-    for attempt in range(max_attempts):
-        eseed = episode_seed(seed, index, attempt)
-        try:
-            probe = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg)
-        except RuntimeError as e:  # no feasible plan on this scene: next attempt
-            err = e
-            continue
-        chosen = (attempt, eseed)
-        if probe.success:
-            break
-    if chosen is None:
-        raise RuntimeError(f"{path}: no demonstration after {max_attempts} attempts ({err})")
-    attempt, eseed = chosen
     overlay = task == "push_shape" and target_overlay
-    with EpisodeWriter(path, rig, fps) as writer:
-        state, held = {}, []
-
-        def hook(m):
-            state["r"] = render.Renderer(m, w, h)
-
-        def on_frame(m, d, i):
-            r = state["r"]
-            pair = (r.render(d, "cam1", depth=False, seg=False)["rgb"], r.render(d, "cam2", depth=False, seg=False)["rgb"])
-            if overlay:  # the goal is known only at the end: hold the (small) frames until then
-                held.append(pair)
-            else:
-                writer.add(*pair)
-
-        try:
-            res = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg, on_frame=on_frame, model_hook=hook)
-        finally:
-            if "r" in state:
-                state["r"].close()
-        if res.success != probe.success or not np.array_equal(res.T_world_tool, probe.T_world_tool):
-            raise RuntimeError(f"{path}: the rendered rerun of seed {eseed} differs from its dry run")
+    # Each attempt is rendered as it runs, into its own writer (one pass over the physics: the
+    # demonstrations almost always succeed at the first attempt, so rendering the few that fail
+    # costs less than simulating every recorded one twice). The first success is kept; if none
+    # succeeds, the last attempt that ran.
+    kept, err = None, None
+    try:
+        for attempt in range(max_attempts):
+            eseed = episode_seed(seed, index, attempt)
+            writer = EpisodeWriter(path, rig, fps)
+            try:
+                res, held = _record_attempt(task, eseed, split, rig, cfg, size, writer, hold=overlay)
+            except RuntimeError as e:  # no feasible plan on this scene: next attempt
+                writer.abort()
+                err = e
+                continue
+            except BaseException:
+                writer.abort()
+                raise
+            if kept is not None:
+                kept[3].abort()
+            kept = (attempt, eseed, res, writer, held)
+            if res.success:
+                break
+        if kept is None:
+            raise RuntimeError(f"{path}: no demonstration after {max_attempts} attempts ({err})")
+        attempt, eseed, res, writer, held = kept
         if overlay:
             from dreamitate_jax.sim.tasks import push_shape as ps
 
@@ -162,6 +179,9 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
                                            alpha=ps.TARGET_ALPHA, grey=ps.TARGET_GREY, source="final object pose")
         writer.commit(task=task, objects=list(res.objects), seed=eseed, success=res.success,
                       tool_poses=poses, extra=json.loads(json.dumps(extra, default=float)))
+    finally:
+        if kept is not None:
+            kept[3].abort()  # a no-op once committed
     return dict(index=index, path=str(path), skipped=False, success=res.success, attempts=attempt + 1,
                 seed=eseed, seconds=time.time() - t0)
 

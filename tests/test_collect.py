@@ -170,3 +170,50 @@ def test_collection_workers_run_jax_on_the_cpu(monkeypatch):
     with worker_environment():
         assert os.environ["JAX_PLATFORMS"] == "cuda"
     assert os.environ["JAX_PLATFORMS"] == "cuda"
+
+
+def test_failed_attempts_leave_nothing_and_the_kept_attempt_is_its_own_demonstration(tmp_path, monkeypatch):
+    """Each attempt is rendered as it runs, into its own writer. Attempt 0 finds no plan and
+    attempt 1 fails its metric, attempt 2 succeeds (all three forced here); attempt 2 is kept: its frames, poses and seed
+    are attempt 2's demonstration alone (nothing of the failed attempts' frames leaks in), and no
+    temporary folder is left. When every attempt fails, the last one is kept, marked failed; when
+    none runs, nothing is written."""
+    from dreamitate_jax.sim import demonstrator as dm
+
+    real = col._record_attempt
+    size, fps, seed = (96, 56), 6.0, 4
+
+    def forced(fail):
+        def rec(task, eseed, *a, **k):
+            i = [col.episode_seed(seed, 0, j) for j in range(3)].index(eseed)
+            if fail[i] == "plan":
+                raise RuntimeError("no feasible plan (forced)")
+            res, held = real(task, eseed, *a, **k)
+            return res._replace(success=fail[i] != "metric"), held
+        return rec
+
+    monkeypatch.setattr(col, "_record_attempt", forced(["plan", "metric", None]))
+    # without the goal overlay, each attempt streams its frames into its writer as they render
+    r = col.collect_one("push_shape", "train", 0, tmp_path / "a", seed=seed, fps=fps, size=size, hand=False,
+                        target_overlay=False)
+    assert r["attempts"] == 3 and r["seed"] == col.episode_seed(seed, 0, 2) and r["success"]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["ep_000000"]  # no *.tmp-* left
+    ep = read_episode(tmp_path / "a" / "ep_000000")
+    ref = dm.run_demonstration("push_shape", r["seed"], "train", rig=col._rig(size),
+                               cfg=dm.DemoConfig(fps=fps, hand=False))
+    assert ep.meta.seed == r["seed"] and ep.meta.extra["attempt"] == 2 and ep.meta.success
+    assert len(ep.frames1) == len(ep.frames2) == ref.n_frames
+    np.testing.assert_array_equal(ep.tool_poses.T_world_tool[:, 0], ref.T_world_tool)
+
+    monkeypatch.setattr(col, "_record_attempt", forced(["metric", "metric", "metric"]))
+    r = col.collect_one("push_shape", "train", 0, tmp_path / "b", seed=seed, fps=fps, size=size, hand=False,
+                        max_attempts=2)
+    assert r["attempts"] == 2 and not r["success"]
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["ep_000000"]
+    assert read_episode(tmp_path / "b" / "ep_000000").meta.extra["attempt"] == 1
+
+    monkeypatch.setattr(col, "_record_attempt", forced(["plan", "plan", "plan"]))
+    with pytest.raises(RuntimeError, match="no demonstration after 3 attempts"):
+        col.collect_one("push_shape", "train", 0, tmp_path / "c", seed=seed, fps=fps, size=size, hand=False,
+                        max_attempts=3)
+    assert not (tmp_path / "c").exists() or not list((tmp_path / "c").iterdir())

@@ -119,7 +119,10 @@ def scene_key(seed: int) -> np.ndarray:
 
 def min_jerk(tau):
     """Minimum-jerk position profile ``s(tau)`` on [0, 1] (clipped outside)."""
-    t = np.clip(tau, 0.0, 1.0)
+    if isinstance(tau, float):  # the per-physics-step call: np.clip costs ~6 us a scalar
+        t = 0.0 if tau < 0.0 else (1.0 if tau > 1.0 else tau)  # NaN stays NaN, as with np.clip
+    else:
+        t = np.clip(tau, 0.0, 1.0)
     return t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
 
 

@@ -80,7 +80,9 @@ def hand_pose(T_world_tool: np.ndarray, shoulder: np.ndarray = SHOULDER) -> np.n
     if np.linalg.norm(x) < 1e-6:  # shaft pointing at the shoulder: any perpendicular
         x = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    # z x x, written out (np.cross costs ~50 us on 3-vectors; this is called every physics step),
+    # with np.cross's own operations, so the result is the same to the bit
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
     out = np.eye(4)
     out[:3, :3] = np.stack([x, y, z], 1)
     out[:3, 3] = p

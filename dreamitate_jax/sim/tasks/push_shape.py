@@ -139,7 +139,13 @@ def _footprint_grid(boxes: np.ndarray, res: float = 0.0015, half: float = 0.16):
 
 def shape_boxes(name: str) -> np.ndarray:
     """Boxes ``(MAX_BOXES, 5)`` = (cx, cy, length, width, angle) of shape ``name`` in its object
-    frame (origin = footprint centroid); padding boxes have length = width = 0."""
+    frame (origin = footprint centroid); padding boxes have length = width = 0. (A fresh copy:
+    the centroid's 1000 x 1000 grid is computed once per shape and process.)"""
+    return _shape_boxes(name).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _shape_boxes(name: str) -> np.ndarray:
     b = _raw_boxes(name)
     P, inside = _footprint_grid(b, res=0.0004, half=0.2)
     cen = P[inside].mean(0)
@@ -152,6 +158,7 @@ def shape_boxes(name: str) -> np.ndarray:
     return np.concatenate([b, pad], 0)
 
 
+@functools.lru_cache(maxsize=None)
 def symmetry_order(name: str) -> int:
     """Largest n in (6, 4, 3, 2) such that the footprint is invariant under a 360/n deg turn."""
     b = shape_boxes(name)
