@@ -74,6 +74,35 @@ def test_generate_matches_diffusers_pipeline(ref_pipe):
 
 
 @pytest.mark.parity
+def test_generate_with_the_temporal_attention_kernel_matches_diffusers(ref_pipe):
+    """The whole generation with the temporal-attention kernel (what ``temporal_attention="auto"``
+    runs on a GPU; here Pallas' interpreter): inside the sampler's scan, with guidance's doubled
+    batch, it matches diffusers' pipeline as the XLA path does."""
+    import dataclasses
+
+    torch = pytest.importorskip("torch")
+    Image = pytest.importorskip("PIL.Image")
+
+    pipe, d = ref_pipe
+    cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
+    cfg = dataclasses.replace(cfg, unet=dataclasses.replace(cfg.unet, temporal_attention="pallas"))
+    img = np.random.default_rng(3).integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
+    noise = np.random.default_rng(4).normal(size=(1, T, HW // 2, HW // 2, 4)).astype(np.float32)
+    with torch.no_grad():
+        ref = pipe(Image.fromarray(img), height=HW, width=HW, num_frames=T, num_inference_steps=STEPS,
+                   min_guidance_scale=1.0, max_guidance_scale=2.5, fps=7, motion_bucket_id=127,
+                   noise_aug_strength=0.0, decode_chunk_size=2,
+                   latents=torch.from_numpy(noise).permute(0, 1, 4, 2, 3), output_type="pt").frames
+    ref = ref.permute(0, 1, 3, 4, 2).numpy()[0]
+    run = lambda p: P.generate(p, cfg, img, img, jax.random.PRNGKey(0), num_steps=STEPS,  # noqa: E731
+                               guidance=(1.0, 2.5), fps_id=6, motion_bucket_id=127, cond_aug=0.0,
+                               noise=jnp.asarray(noise), output="float")
+    assert "pallas_call" in str(jax.make_jaxpr(run)(params))  # the kernel is what runs (not a fallback)
+    out = jax.jit(run)(params)
+    assert _rel(out, ref) <= 1e-4
+
+
+@pytest.mark.parity
 def test_stereo_conditioning_follows_views(ref_pipe):
     torch = pytest.importorskip("torch")
     Image = pytest.importorskip("PIL.Image")
