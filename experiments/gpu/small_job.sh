@@ -5,6 +5,11 @@
 #   bash experiments/gpu/detach.sh wait small 570 'pack.tar.*'      (each later call)
 # Carry data/push_ov_192 (experiments/resize_episodes.py), data/push_test (or TEST_EPS=48 collects it
 # here), .whl (MJX for P7; without P7, MuJoCo and trimesh suffice) and .gl.
+# On a bare machine (no training data carried), COLLECT_EPS=N collects the whole training set here
+# (with WARM=1 its first 40 episodes come before the warm-up, the rest while it compiles), e.g.
+#   COLLECT_EPS=5400 COLLECT_S=560 WARM=1 TEST_EPS=48 bash experiments/gpu/detach.sh start small ...
+# DATA_ONLY=1: stop once the data are in DATA (checked on a 2-core CPU with MUJOCO_GL=osmesa,
+# COLLECT_EPS=44 WARM=1: 40 then 4 more episodes, all 44 linked into DATA, 107 s; 2026-12-25).
 # (The full-config train-step benchmark is stage `train` of benchmarks.sh, a call of its own: on
 # 2026-12-22 its first of four measurements did not finish in 240 s.)
 # TRAIN_S: the training's own budget (start-up, compile and export included; default: what is
@@ -50,10 +55,31 @@ save_cache() {
   tar czf "$OUT/jax_cache.tgz.tmp" -C "$(dirname "$CACHE_DIR")" "$(basename "$CACHE_DIR")" \
     && mv "$OUT/jax_cache.tgz.tmp" "$OUT/jax_cache.tgz" && echo "compilation cache: $(du -h "$OUT/jax_cache.tgz" | cut -f1)"
 }
+# COLLECT_EPS=N: collect N more training episodes here (scene seed COLLECT_SEED, default 1,
+# so new scenes; COLLECT_WORKERS processes, default 13; at most COLLECT_S s, default 600), resized
+# to 192x112 and linked into DATA as s<seed>_ep_*: on 2026-12-22 the model fitted its 968
+# training clips and did not generalise to the test shapes. On a bare machine (nothing carried:
+# data do not persist between sessions) this is the whole training set.
+mkdir -p "$DATA"
+collect_more() {  # N: episodes 0..N-1 of seed COLLECT_SEED (a collection resumes: those present are kept)
+  local seed=${COLLECT_SEED:-1}
+  timeout -k 30 -s INT "${COLLECT_S:-600}" python3 -m dreamitate_jax.cli collect --task push_shape --split train \
+    --episodes "$1" --seed "$seed" --out "/tmp/more_$seed" --size 384x224 --fps 6 --steps 3 \
+    --workers "${COLLECT_WORKERS:-13}" --no-progress 2>&1 | tee -a "$OUT/collect.log" | tail -3
+  echo "collected $(ls -d /tmp/more_$seed/ep_* 2>/dev/null | wc -l) episodes after $(( $(date +%s) - T_JOB )) s"
+  python3 experiments/resize_episodes.py "/tmp/more_$seed" "/tmp/more_${seed}_192" --size 192x112 --workers 16 | tail -1
+  for d in "/tmp/more_${seed}_192"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$d" "$DATA/s${seed}_$(basename "$d")"; done
+  echo "training episodes: $(ls "$DATA" | wc -l) after $(( $(date +%s) - T_JOB )) s"
+}
+# the warm-up below trains on 40 of DATA's episodes: with fewer carried, the collection's first 40
+# come first (the rest are collected while it compiles)
+if [ -n "${WARM:-}" ] && [ "${COLLECT_EPS:-0}" -gt 0 ] && [ "$(ls "$DATA" | wc -l)" -lt 40 ]; then
+  collect_more $(( COLLECT_EPS < 40 ? COLLECT_EPS : 40 ))
+fi
 WARM_PID=
 # matches the warm-up's timeout and python (timeout runs in a process group of its own)
 WARM_PAT="train_small_push.py --data /tmp/warm_data"
-if [ -n "${WARM:-}" ]; then
+if [ -n "${WARM:-}" ] && [ -z "${DATA_ONLY:-}" ]; then
   rm -rf /tmp/warm_data /tmp/warm_run && mkdir -p /tmp/warm_data /tmp/warm_out
   for d in $(ls "$DATA" | head -40); do ln -sfn "$(cd "$DATA/$d" && pwd)" "/tmp/warm_data/$d"; done
   OUT=/tmp/warm_out XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 RUN=/tmp/warm_run DATA=/tmp/warm_data TOTAL=3000 NO_VAE_CKPT=1 \
@@ -65,20 +91,10 @@ if [ -n "${WARM:-}" ]; then
     # KILL, not INT: nothing of the warm-up is kept but the cache (written before the step ran)
     pkill -KILL -f "$WARM_PAT" ) &
 fi
-# COLLECT_EPS=N: first collect N more training episodes here (scene seed COLLECT_SEED, default 1,
-# so new scenes; COLLECT_WORKERS processes, default 13; at most COLLECT_S s, default 600), resized
-# to 192x112 and linked into DATA as s<seed>_ep_*: on 2026-12-22 the model fitted its 968
-# training clips and did not generalise to the test shapes
 if [ "${COLLECT_EPS:-0}" -gt 0 ]; then
-  seed=${COLLECT_SEED:-1}
-  timeout -k 30 -s INT "${COLLECT_S:-600}" python3 -m dreamitate_jax.cli collect --task push_shape --split train \
-    --episodes "$COLLECT_EPS" --seed "$seed" --out "/tmp/more_$seed" --size 384x224 --fps 6 --steps 3 \
-    --workers "${COLLECT_WORKERS:-13}" --no-progress 2>&1 | tee "$OUT/collect.log" | tail -3
-  echo "collected $(ls -d /tmp/more_$seed/ep_* 2>/dev/null | wc -l) episodes after $(( $(date +%s) - T_JOB )) s"
-  python3 experiments/resize_episodes.py "/tmp/more_$seed" "/tmp/more_${seed}_192" --size 192x112 --workers 16 | tail -1
-  for d in "/tmp/more_${seed}_192"/ep_*; do [ -f "$d/meta.json" ] && ln -sfn "$d" "$DATA/s${seed}_$(basename "$d")"; done
-  echo "training episodes: $(ls "$DATA" | wc -l) after $(( $(date +%s) - T_JOB )) s"
+  collect_more "$COLLECT_EPS"
 fi
+[ -n "${DATA_ONLY:-}" ] && { echo "DATA_ONLY: $(ls "$DATA" | wc -l) training episodes in $DATA; stopping"; exit 0; }
 if [ -n "$WARM_PID" ]; then
   # the warm-up must be gone (its GPU memory freed) before the real run starts: it gets at most
   # WARM_WAIT s (default 150) more to reach its first step
