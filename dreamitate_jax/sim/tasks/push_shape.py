@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dreamitate_jax import geometry as geo
 from dreamitate_jax.camera import StereoRig
 from dreamitate_jax.sim import scenes
 
