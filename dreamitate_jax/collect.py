@@ -35,7 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["PAPER_SIZES", "episode_seed", "episode_name", "collect", "collect_one", "parse_size", "main"]
+__all__ = ["PAPER_SIZES", "RecordingError", "episode_seed", "episode_name", "collect", "collect_one", "parse_size", "main"]
 
 PAPER_SIZES = {"rotation": 371, "scooping": 368, "sweeping": 356, "push_shape": 727}  # Table 1
 FULL_SIZE = (1280, 720)
@@ -71,10 +71,16 @@ def _rig(size):
     return rig
 
 
+class RecordingError(Exception):
+    """Rendering or writing a frame failed (not a RuntimeError: those are the demonstrator's "no
+    feasible plan", after which the next attempt is tried; a broken renderer must not be)."""
+
+
 def _record_attempt(task, eseed, split, rig, cfg, size, writer, hold: bool):
     """One demonstration of scene seed ``eseed``, both views rendered at every frame: streamed
     into ``writer``, or, with ``hold`` (push-shape's goal overlay, known only at the end), kept
-    in memory and returned. Returns ``(DemoResult, held frame pairs)``."""
+    in memory and returned. Returns ``(DemoResult, held frame pairs)``; a failure of the renderer
+    or the writer is raised as :class:`RecordingError`."""
     from dreamitate_jax.sim import demonstrator as dm
     from dreamitate_jax.sim import render
 
@@ -82,15 +88,22 @@ def _record_attempt(task, eseed, split, rig, cfg, size, writer, hold: bool):
     state, held = {}, []
 
     def hook(m):
-        state["r"] = render.Renderer(m, w, h)
+        try:
+            state["r"] = render.Renderer(m, w, h)
+        except Exception as e:
+            raise RecordingError(f"renderer ({os.environ.get('MUJOCO_GL')}, {w}x{h}): {e}") from e
 
     def on_frame(m, d, i):
-        r = state["r"]
-        pair = (r.render(d, "cam1", depth=False, seg=False)["rgb"], r.render(d, "cam2", depth=False, seg=False)["rgb"])
-        if hold:
-            held.append(pair)
-        else:
-            writer.add(*pair)
+        try:
+            r = state["r"]
+            pair = (r.render(d, "cam1", depth=False, seg=False)["rgb"],
+                    r.render(d, "cam2", depth=False, seg=False)["rgb"])
+            if hold:
+                held.append(pair)
+            else:
+                writer.add(*pair)
+        except Exception as e:
+            raise RecordingError(f"frame {i}: {e}") from e
 
     try:
         res = dm.run_demonstration(task, eseed, split, rig=rig, cfg=cfg, on_frame=on_frame, model_hook=hook)
@@ -130,7 +143,7 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
     # demonstrations almost always succeed at the first attempt, so rendering the few that fail
     # costs less than simulating every recorded one twice). The first success is kept; if none
     # succeeds, the last attempt that ran.
-    kept, err = None, None
+    kept, kept_writer, err = None, None, None
     try:
         for attempt in range(max_attempts):
             eseed = episode_seed(seed, index, attempt)
@@ -144,14 +157,14 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
             except BaseException:
                 writer.abort()
                 raise
-            if kept is not None:
-                kept[3].abort()
-            kept = (attempt, eseed, res, writer, held)
+            if kept_writer is not None:
+                kept_writer.abort()
+            kept, kept_writer = (attempt, eseed, res, held), writer
             if res.success:
                 break
         if kept is None:
             raise RuntimeError(f"{path}: no demonstration after {max_attempts} attempts ({err})")
-        attempt, eseed, res, writer, held = kept
+        (attempt, eseed, res, held), writer = kept, kept_writer
         if overlay:
             from dreamitate_jax.sim.tasks import push_shape as ps
 
@@ -180,8 +193,8 @@ def collect_one(task: str, split: str, index: int, out: str | os.PathLike, seed:
         writer.commit(task=task, objects=list(res.objects), seed=eseed, success=res.success,
                       tool_poses=poses, extra=json.loads(json.dumps(extra, default=float)))
     finally:
-        if kept is not None:
-            kept[3].abort()  # a no-op once committed
+        if kept_writer is not None:
+            kept_writer.abort()  # a no-op once committed
     return dict(index=index, path=str(path), skipped=False, success=res.success, attempts=attempt + 1,
                 seed=eseed, seconds=time.time() - t0)
 

@@ -217,3 +217,22 @@ def test_failed_attempts_leave_nothing_and_the_kept_attempt_is_its_own_demonstra
         col.collect_one("push_shape", "train", 0, tmp_path / "c", seed=seed, fps=fps, size=size, hand=False,
                         max_attempts=3)
     assert not (tmp_path / "c").exists() or not list((tmp_path / "c").iterdir())
+
+
+def test_a_broken_renderer_is_raised_at_once_not_retried(tmp_path, monkeypatch):
+    """The demonstrator's RuntimeError ("no feasible plan") means: try the next attempt. A renderer
+    that fails, with whatever error, must not be taken for one: the first attempt raises
+    RecordingError, no further attempt is simulated, and nothing is left in the folder."""
+    from dreamitate_jax.sim import render
+
+    made = []
+
+    def broken(*a, **k):
+        made.append(1)
+        raise RuntimeError("no GL context (forced)")
+
+    monkeypatch.setattr(render, "Renderer", broken)
+    with pytest.raises(col.RecordingError, match="renderer .*no GL context"):
+        col.collect_one("push_shape", "train", 0, tmp_path / "a", seed=4, fps=6.0, size=(96, 56), hand=False)
+    assert made == [1]
+    assert not list((tmp_path / "a").iterdir())
