@@ -47,22 +47,30 @@ def ref_pipe(tmp_path_factory):
     return pipe, str(d)
 
 
-@pytest.mark.parity
-@pytest.mark.slow
-def test_generate_matches_diffusers_pipeline(ref_pipe):
-    torch = pytest.importorskip("torch")
-    Image = pytest.importorskip("PIL.Image")
+def _diffusers_video(pipe, img, noise):
+    """diffusers' pipeline on ``img`` from the latent ``noise (1, T, h, w, 4)``, per-frame guidance
+    1.0 -> 2.5, no conditioning noise: (T, H, W, 3) in [0, 1]."""
+    import torch
+    from PIL import Image
 
-    pipe, d = ref_pipe
-    cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
-    img = np.random.default_rng(0).integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
-    noise = np.random.default_rng(1).normal(size=(1, T, HW // 2, HW // 2, 4)).astype(np.float32)
     with torch.no_grad():
         ref = pipe(Image.fromarray(img), height=HW, width=HW, num_frames=T, num_inference_steps=STEPS,
                    min_guidance_scale=1.0, max_guidance_scale=2.5, fps=7, motion_bucket_id=127,
                    noise_aug_strength=0.0, decode_chunk_size=2,
                    latents=torch.from_numpy(noise).permute(0, 1, 4, 2, 3), output_type="pt").frames
-    ref = ref.permute(0, 1, 3, 4, 2).numpy()[0]  # (T, H, W, 3) in [0, 1]
+    return ref.permute(0, 1, 3, 4, 2).numpy()[0]
+
+
+@pytest.mark.parity
+@pytest.mark.slow
+def test_generate_matches_diffusers_pipeline(ref_pipe):
+    pytest.importorskip("PIL.Image")
+
+    pipe, d = ref_pipe
+    cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
+    img = np.random.default_rng(0).integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
+    noise = np.random.default_rng(1).normal(size=(1, T, HW // 2, HW // 2, 4)).astype(np.float32)
+    ref = _diffusers_video(pipe, img, noise)
     # the same image for both views == diffusers' single-image conditioning
     out = P.generate_jit(params, cfg, img, img, jax.random.PRNGKey(0), num_steps=STEPS, guidance=(1.0, 2.5),
                          fps_id=6, motion_bucket_id=127, cond_aug=0.0, noise=jnp.asarray(noise), output="float")
@@ -80,20 +88,14 @@ def test_generate_with_the_temporal_attention_kernel_matches_diffusers(ref_pipe)
     batch, it matches diffusers' pipeline as the XLA path does."""
     import dataclasses
 
-    torch = pytest.importorskip("torch")
-    Image = pytest.importorskip("PIL.Image")
+    pytest.importorskip("PIL.Image")
 
     pipe, d = ref_pipe
     cfg, params = P.load_pipeline(d, num_frames=T, split=3, decode_chunk=2)
     cfg = dataclasses.replace(cfg, unet=dataclasses.replace(cfg.unet, temporal_attention="pallas"))
     img = np.random.default_rng(3).integers(0, 256, size=(HW, HW, 3), dtype=np.uint8)
     noise = np.random.default_rng(4).normal(size=(1, T, HW // 2, HW // 2, 4)).astype(np.float32)
-    with torch.no_grad():
-        ref = pipe(Image.fromarray(img), height=HW, width=HW, num_frames=T, num_inference_steps=STEPS,
-                   min_guidance_scale=1.0, max_guidance_scale=2.5, fps=7, motion_bucket_id=127,
-                   noise_aug_strength=0.0, decode_chunk_size=2,
-                   latents=torch.from_numpy(noise).permute(0, 1, 4, 2, 3), output_type="pt").frames
-    ref = ref.permute(0, 1, 3, 4, 2).numpy()[0]
+    ref = _diffusers_video(pipe, img, noise)
     run = lambda p: P.generate(p, cfg, img, img, jax.random.PRNGKey(0), num_steps=STEPS,  # noqa: E731
                                guidance=(1.0, 2.5), fps_id=6, motion_bucket_id=127, cond_aug=0.0,
                                noise=jnp.asarray(noise), output="float")
